@@ -1,0 +1,19 @@
+"""fsmc: a differentiable JAX simulator and gain tuner for function-space sliding-mode
+motion control of interacting systems (Sabanovic et al., IFAC 2007)."""
+
+from fsmc import metrics
+from fsmc.controller import Controller
+from fsmc.environment import Environment
+from fsmc.function_map import EQ26, FunctionMap
+from fsmc.gains import Gains, paper_gains
+from fsmc.plant import Plant, paper_plant
+from fsmc.scenario import Scenario, function_disturbance, paper_scenario
+from fsmc.simulate import Trajectory, simulate
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Controller", "Environment", "EQ26", "FunctionMap", "Gains", "Plant", "Scenario",
+    "Trajectory", "function_disturbance", "metrics", "paper_gains", "paper_plant",
+    "paper_scenario", "simulate",
+]

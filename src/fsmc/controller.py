@@ -1,0 +1,83 @@
+"""Static controller configuration: which estimator, reaching law, saturation, sensors."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from fsmc.function_map import PAPER_MAP, FunctionMap
+
+ESTIMATORS = ("previous", "dob_function", "dob_robot", "none")
+REACHING = ("linear", "power")
+SATURATION = ("smooth", "hard")
+FORCE_SENSORS = ("ideal", "observer")
+
+
+def _choice(name: str, value, allowed) -> None:
+    if value not in allowed:
+        raise ValueError(f"Controller.{name} must be one of {allowed}, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Controller:
+    """The static choices of the function-space SMC (hashable; a jit static argument).
+
+    estimator: how the equivalent control is estimated (README "Model", step 4):
+        "previous" (paper eq. 8), "dob_function", "dob_robot", or "none".
+    reaching: "linear" ``D*sigma`` (eq. 7) or "power" (smoothed finite-time law).
+    saturation: "smooth" (tanh) or "hard" (clip) actuator limit.
+    ideal_sensor: use the true q, qd instead of the quantised, filtered measurement.
+    smoothing: eps of the smoothed power law [same unit as sigma].
+    function_map: the role map (default: paper eq. 26).
+    force_sensor: "ideal" (true contact force) or "observer" (reaction-force observer on the
+        DOB estimate; needs a DOB estimator).
+    contact_threshold: [N] the summed measured leg force above which the platform counts as
+        in contact (the force loop's theta runs only then).
+
+    Example:
+        >>> ctrl = fsmc.Controller(estimator="dob_robot", saturation="hard")
+    """
+
+    estimator: str = "dob_function"
+    reaching: str = "linear"
+    saturation: str = "smooth"
+    ideal_sensor: bool = False
+    smoothing: float = 1e-8
+    function_map: FunctionMap = PAPER_MAP
+    force_sensor: str = "ideal"
+    contact_threshold: float = 0.05
+
+    def __post_init__(self):
+        _choice("estimator", self.estimator, ESTIMATORS)
+        _choice("reaching", self.reaching, REACHING)
+        _choice("saturation", self.saturation, SATURATION)
+        _choice("force_sensor", self.force_sensor, FORCE_SENSORS)
+        if not isinstance(self.ideal_sensor, bool):
+            raise ValueError(f"Controller.ideal_sensor must be a bool, got {self.ideal_sensor!r}")
+        for name in ("smoothing", "contact_threshold"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"Controller.{name} must be a finite number, got {v!r}")
+        if not self.smoothing > 0:
+            raise ValueError(f"Controller.smoothing must be positive, got {self.smoothing!r}")
+        if self.contact_threshold < 0:
+            raise ValueError(
+                f"Controller.contact_threshold must be >= 0, got {self.contact_threshold!r}"
+            )
+        if not isinstance(self.function_map, FunctionMap):
+            raise ValueError(
+                "Controller.function_map must be a fsmc.FunctionMap, got "
+                f"{type(self.function_map).__name__}"
+            )
+        if self.force_sensor == "observer" and not self.estimator.startswith("dob"):
+            raise ValueError(
+                "Controller.force_sensor='observer' builds on the DOB estimate and needs "
+                f"estimator 'dob_function' or 'dob_robot', got estimator={self.estimator!r}"
+            )
+
+    def replace(self, **fields) -> "Controller":
+        names = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(fields) - names)
+        if unknown:
+            raise ValueError(f"Controller has no field {unknown[0]!r}; fields are {sorted(names)}")
+        return dataclasses.replace(self, **fields)

@@ -1,0 +1,67 @@
+"""Scalar performance measures of a `Trajectory`, each a pure, differentiable function.
+
+Errors are of the true state in function space (``phi - phi_ref``, metres); forces are the
+applied leg forces (newtons). The tuner uses these directly as objectives.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from fsmc.simulate import Trajectory
+
+COORDINATES = ("z", "rot_AM3", "rot_BM2")
+
+
+def tracking_error(traj: Trajectory) -> jax.Array:
+    """phi - phi_ref (N, 3) [m]."""
+    return traj.phi - traj.phi_ref
+
+
+def rms_error(traj: Trajectory) -> jax.Array:
+    """RMS over time and the three function coordinates [m]."""
+    return jnp.sqrt(jnp.mean(tracking_error(traj) ** 2))
+
+
+def rms_error_per_coordinate(traj: Trajectory) -> jax.Array:
+    """RMS over time of each function coordinate (3,) [m]."""
+    return jnp.sqrt(jnp.mean(tracking_error(traj) ** 2, axis=-2))
+
+
+def max_error(traj: Trajectory) -> jax.Array:
+    """Largest absolute function-space error over time and coordinates [m]."""
+    return jnp.max(jnp.abs(tracking_error(traj)))
+
+
+def max_error_per_coordinate(traj: Trajectory) -> jax.Array:
+    """Largest absolute error of each function coordinate (3,) [m]."""
+    return jnp.max(jnp.abs(tracking_error(traj)), axis=-2)
+
+
+def rms_force(traj: Trajectory) -> jax.Array:
+    """RMS applied force over time and legs [N] (control effort)."""
+    return jnp.sqrt(jnp.mean(traj.force**2))
+
+
+def chattering(traj: Trajectory) -> jax.Array:
+    """Mean absolute force increment per sample, over samples 1..N-1 and legs [N]."""
+    return jnp.mean(jnp.abs(jnp.diff(traj.force, axis=-2)))
+
+
+ALL = {
+    "rms_error": rms_error,
+    "max_error": max_error,
+    "rms_force": rms_force,
+    "chattering": chattering,
+}
+
+
+def summary(traj: Trajectory) -> dict[str, float]:
+    """All scalar metrics, per coordinate too, as Python floats (for reports)."""
+    out = {name: float(fn(traj)) for name, fn in ALL.items()}
+    for name, fn in (("rms_error", rms_error_per_coordinate), ("max_error", max_error_per_coordinate)):
+        for c, v in zip(COORDINATES, fn(traj)):
+            out[f"{name}_{c}"] = float(v)
+    out["diverged"] = bool(traj.diverged)
+    return out

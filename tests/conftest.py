@@ -1,0 +1,10 @@
+"""Strict numerics for the whole suite: float64 and no implicit rank promotion."""
+
+import os
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
