@@ -1,0 +1,101 @@
+"""Bad input is rejected by name before compilation; divergence is flagged, not NaN."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fsmc
+
+PLANT, GAINS = fsmc.paper_plant(), fsmc.paper_gains()
+SC = fsmc.paper_scenario(horizon=0.01)
+
+
+def sim(plant=PLANT, gains=GAINS, sc=SC, **kw):
+    return fsmc.simulate(plant, gains, sc, **kw)
+
+
+@pytest.mark.parametrize("field", ["C", "Q", "g", "g_v"])
+@pytest.mark.parametrize("value", [0.0, -3.0])
+def test_non_positive_gain(field, value):
+    with pytest.raises(ValueError, match=rf"Gains\.{field} must be positive.*{value:g}"):
+        sim(gains=GAINS.replace(**{field: value}))
+
+
+@pytest.mark.parametrize("field", ["mass", "mass_nominal"])
+def test_non_positive_mass(field):
+    with pytest.raises(ValueError, match=rf"Plant\.{field} must be positive.*-1"):
+        sim(plant=PLANT.replace(**{field: [1500.0, -1.0, 1500.0]}))
+
+
+@pytest.mark.parametrize("dt", [0.0, -1e-4])
+def test_non_positive_dt(dt):
+    with pytest.raises(ValueError, match=r"Scenario\.dt must be positive"):
+        sim(sc=SC.replace(dt=dt))
+
+
+def test_nan_rejected_by_name():
+    with pytest.raises(ValueError, match=r"Gains\.D must be finite.*nan"):
+        sim(gains=GAINS.replace(D=[50.0, float("nan"), 50.0]))
+    q_ref = np.asarray(SC.q_ref).copy()
+    q_ref[3, 1] = np.nan
+    with pytest.raises(ValueError, match=r"Scenario\.q_ref must be finite"):
+        sim(sc=SC.replace(q_ref=q_ref))
+
+
+def test_wrong_shapes():
+    with pytest.raises(ValueError, match=r"Gains\.C must have shape \(3,\), got \(2,\)"):
+        sim(gains=GAINS.replace(C=jnp.ones(2)))
+    with pytest.raises(ValueError, match=r"Gains\.C must have shape .*got \(4, 3\).*vmap"):
+        sim(gains=GAINS.replace(C=jnp.ones((4, 3))))
+    with pytest.raises(ValueError, match=r"Scenario\.f_dis has 5 samples but q_ref has 100"):
+        sim(sc=SC.replace(f_dis=jnp.zeros((5, 3))))
+    with pytest.raises(ValueError, match=r"Scenario\.qd_ref must have shape \(N, 3\)"):
+        sim(sc=SC.replace(qd_ref=jnp.zeros((100, 2))))
+    with pytest.raises(ValueError, match=r"key must be one PRNG key"):
+        sim(key=jax.random.split(jax.random.key(0), 4))
+
+
+def test_bad_controller_options():
+    with pytest.raises(ValueError, match=r"Controller\.estimator must be one of .* got 'kalman'"):
+        fsmc.Controller(estimator="kalman")
+    with pytest.raises(ValueError, match=r"Controller\.saturation"):
+        fsmc.Controller(saturation="soft")
+    with pytest.raises(ValueError, match=r"Controller\.smoothing must be positive"):
+        fsmc.Controller(smoothing=0.0)
+    with pytest.raises(ValueError, match=r"Gains has no field 'c'"):
+        GAINS.replace(c=1.0)
+
+
+def test_rank_deficient_map_names_its_rank():
+    with pytest.raises(ValueError, match=r"rank 2"):
+        fsmc.FunctionMap.linear([[1, -1, 0], [1, 0, -1], [0, 1, -1]])
+
+
+def test_errors_come_before_compilation():
+    bad, sc = GAINS.replace(g_v=-1.0), fsmc.paper_scenario(horizon=0.0123)
+    compiles = []
+    listener = lambda event, d, **kw: compiles.append(event) if "backend_compile" in event else None
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        with pytest.raises(ValueError):
+            sim(gains=bad, sc=sc)
+        assert compiles == []
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+
+
+def test_divergence_is_flagged_with_finite_output():
+    # D dt = 100 makes eq. 8's discrete loop unstable; no saturation to contain it.
+    plant = PLANT.replace(quantum=0.0, force_limit=1e30)
+    gains = GAINS.replace(D=1e6)
+    traj = sim(plant=plant, gains=gains, sc=fsmc.paper_scenario(horizon=0.05),
+               controller=fsmc.Controller(estimator="previous", saturation="hard"))
+    assert bool(traj.diverged)
+    for name in ("q", "qd", "force", "sigma"):
+        assert np.all(np.isfinite(np.asarray(getattr(traj, name)))), name
+    assert float(np.max(np.abs(traj.q))) <= 1.0
+
+
+def test_stable_run_is_not_flagged():
+    assert not bool(sim().diverged)
