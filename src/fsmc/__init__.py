@@ -9,11 +9,16 @@ from fsmc.gains import Gains, paper_gains
 from fsmc.plant import Plant, paper_plant
 from fsmc.scenario import Scenario, function_disturbance, paper_scenario
 from fsmc.simulate import Trajectory, simulate
+from fsmc.evaluate import evaluate
+from fsmc.sweep import batch_gains, sweep
+from fsmc.tune import random_search, tune
+from fsmc.tune_result import TuneResult
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Controller", "Environment", "EQ26", "FunctionMap", "Gains", "Plant", "Scenario",
     "Trajectory", "function_disturbance", "metrics", "paper_gains", "paper_plant",
-    "paper_scenario", "simulate",
+    "paper_scenario", "simulate", "evaluate", "sweep", "batch_gains", "tune",
+    "random_search", "TuneResult",
 ]

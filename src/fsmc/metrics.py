@@ -65,3 +65,12 @@ def summary(traj: Trajectory) -> dict[str, float]:
             out[f"{name}_{c}"] = float(v)
     out["diverged"] = bool(traj.diverged)
     return out
+
+
+def force_error(traj: Trajectory, f_ref: jax.Array, function_map=None) -> jax.Array:
+    """RMS of the function-space contact force ``Tm f_env`` minus ``f_ref`` ((N, 3)) [N]."""
+    from fsmc.function_map import PAPER_MAP
+
+    fm = PAPER_MAP if function_map is None else function_map
+    f_phi = jax.vmap(fm.to_function)(traj.q, traj.f_env)
+    return jnp.sqrt(jnp.mean((f_phi - f_ref) ** 2))

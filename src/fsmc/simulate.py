@@ -182,9 +182,10 @@ def make_step(ctrl: Controller, n_sub: int, dis_hold: int):
             # Reaction-force observer: the DOB estimate less the modelled load and friction.
             friction = plant.viscous * qd_m + plant.coulomb * jnp.tanh(qd_m / plant.v_s)
             f_meas = d_hat_f - plant.gravity_load - friction
-        f_phi = fm.to_function(q_m, f_meas)
         in_contact = jnp.sum(f_meas) > ctrl.contact_threshold
-        # eq. 13: theta integrates the force error in contact and is zero out of it
+        # eq. 13: the interaction force g_ij is zero without contact (an observer reads its own
+        # transients and lag as force), and theta integrates the force error only in contact
+        f_phi = jnp.where(in_contact, fm.to_function(q_m, f_meas), 0.0)
         theta = jnp.where(in_contact, state.theta + dt * gains.K_f * (inputs.f_ref - f_phi), 0.0)
 
         # Sliding variable, reaching law, desired function acceleration (eqs. 3, 6, 7, 13).

@@ -1,0 +1,101 @@
+"""Tuning objectives (per ensemble member) and risk measures (over the members)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+
+from fsmc.evaluate import METRICS, rollout_metrics
+
+ALIASES = {"effort": "rms_force"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """``fn(plant, gains, scenario, key, environment, controller) -> scalar`` with a name."""
+
+    name: str
+    fn: Callable
+
+    def __call__(self, *args):
+        return self.fn(*args)
+
+
+def _metric_objective(names: tuple[str, ...], weights: tuple[float, ...]) -> Callable:
+    def fn(plant, gains, scenario, key, env, ctrl):
+        out = rollout_metrics(plant, gains, scenario, key, env, ctrl)
+        return sum(w * out[n] for n, w in zip(names, weights))
+
+    return fn
+
+
+def _trajectory_objective(f: Callable) -> Callable:
+    from fsmc.simulate import _simulate
+
+    def fn(plant, gains, scenario, key, env, ctrl):
+        return f(_simulate(plant, gains, scenario, key, env, ctrl))
+
+    return fn
+
+
+def make_objective(objective, weights=None) -> Objective:
+    """A metric name, several names with ``weights`` (sequence or dict), or a callable
+    ``Trajectory -> scalar`` (which rolls out the full trajectory)."""
+    if callable(objective) and not isinstance(objective, str):
+        if weights is not None:
+            raise ValueError("weights apply to metric names, not to a callable objective")
+        return Objective(getattr(objective, "__name__", "callable"), _trajectory_objective(objective))
+    if isinstance(weights, dict):
+        names, ws = tuple(weights), tuple(float(w) for w in weights.values())
+    else:
+        names = (objective,) if isinstance(objective, str) else tuple(objective)
+        ws = (1.0,) * len(names) if weights is None else tuple(float(w) for w in weights)
+    if not names:
+        raise ValueError("objective must name at least one metric")
+    if len(ws) != len(names):
+        raise ValueError(f"weights has {len(ws)} entries for {len(names)} objectives {names}")
+    names = tuple(ALIASES.get(n, n) for n in names)
+    for n in names:
+        if n not in METRICS:
+            raise ValueError(f"unknown objective {n!r}; choose from {METRICS + tuple(ALIASES)} or a callable")
+    for w in ws:
+        if not (math.isfinite(w) and w >= 0):
+            raise ValueError(f"objective weights must be finite and >= 0, got {w!r}")
+    if not any(w > 0 for w in ws):
+        raise ValueError(f"at least one objective weight must be positive, got {ws}")
+    label = names[0] if len(names) == 1 and ws == (1.0,) else "+".join(f"{w:g}*{n}" for n, w in zip(names, ws))
+    return Objective(label, _metric_objective(names, ws))
+
+
+def parse_risk(risk: str) -> tuple[str, float]:
+    """``"mean"``, ``"max"`` or ``"cvar:ALPHA"`` (0 < ALPHA < 1) -> (kind, alpha)."""
+    if risk in ("mean", "max"):
+        return (risk, 0.0)
+    if isinstance(risk, str) and risk.startswith("cvar:"):
+        try:
+            alpha = float(risk[5:])
+        except ValueError:
+            alpha = float("nan")
+        if 0.0 < alpha < 1.0:
+            return ("cvar", alpha)
+    raise ValueError(f"risk must be 'mean', 'max' or 'cvar:ALPHA' with 0 < ALPHA < 1, got {risk!r}")
+
+
+def cvar(losses: jax.Array, alpha: float) -> jax.Array:
+    """Mean of the worst ``ceil((1 - alpha) n)`` members (at least one) of ``losses`` (n,)."""
+    n = losses.shape[0]
+    k = max(1, math.ceil((1.0 - alpha) * n - 1e-9))
+    return jnp.mean(jnp.sort(losses)[n - k:])
+
+
+def risk_reduce(losses: jax.Array, risk: tuple[str, float]) -> jax.Array:
+    kind, alpha = risk
+    if kind == "mean":
+        return jnp.mean(losses)
+    if kind == "max":
+        return jnp.max(losses)
+    return cvar(losses, alpha)

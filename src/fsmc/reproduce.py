@@ -1,0 +1,283 @@
+"""The paper's simulation study (sec. 4), rerun for every equivalent-control estimator.
+
+`run_reproduction` simulates `fsmc.paper_scenario` with each estimator ("previous" = eq. 8,
+"dob_function", "dob_robot", "none"), with the default quantised position sensor and with an
+ideal sensor for contrast, all from the same key (so every run sees the same disturbance),
+and writes to ``out_dir``:
+
+- ``fig2_robot_positions_<est>.png`` .. ``fig5_function_error_force_<est>.png``: the paper's
+  Figs. 2-5 for ``dob_robot`` and ``dob_function`` (quantised sensor);
+- ``comparison_quantised.png``, ``comparison_ideal.png``: the four estimators side by side;
+- ``metrics.json``: `fsmc.metrics.summary` of every run, the settings and the wall time;
+- ``metrics.md``: the same as a Markdown table, with the measured difference between the
+  robot-space and function-space DOB (algebraically identical for equal ``g``; SPEC sec. 4).
+
+Runs are in float64 by default: with equal ``g`` the two DOB placements differ only by
+rounding, and float32 rounding, amplified by the quantiser, would hide that identity.
+
+Example:
+    >>> result = fsmc.reproduce.run_reproduction("results/paper", horizon=10.0)
+    >>> result["runs"][0]["rms_error"]
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from fsmc import metrics
+from fsmc.controller import Controller
+from fsmc.function_map import EQ26
+from fsmc.gains import Gains, paper_gains
+from fsmc.plant import Plant, paper_plant
+from fsmc.scenario import paper_scenario
+from fsmc.simulate import Trajectory, simulate
+
+ESTIMATORS = ("previous", "dob_function", "dob_robot", "none")
+SENSORS = ("quantised", "ideal")
+DESCRIPTIONS = {
+    "previous": "eq. 8: previous-sample estimate of the equivalent control",
+    "dob_function": "disturbance observer on each virtual plant (function space)",
+    "dob_robot": "disturbance observer on each leg (robot space)",
+    "none": "acceleration control without compensation",
+}
+FIGURE_ESTIMATORS = ("dob_robot", "dob_function")
+FIGURE_NAMES = {
+    "fig2": "fig2_robot_positions",
+    "fig3": "fig3_robot_error_force",
+    "fig4": "fig4_function_positions",
+    "fig5": "fig5_function_error_force",
+}
+PLOT_STRIDE = 10  # every 10th sample in the figures (1 ms at dt = 0.1 ms)
+
+
+def label(estimator: str, sensor: str) -> str:
+    """Run label, e.g. ``"dob_robot/quantised"``."""
+    return f"{estimator}/{sensor}"
+
+
+def _check_settings(horizon, key) -> None:
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, float)) or not (
+        math.isfinite(horizon) and horizon > 0
+    ):
+        raise ValueError(f"horizon must be a positive, finite number of seconds, got {horizon!r}")
+    if isinstance(key, bool) or not isinstance(key, (int, np.integer)) or key < 0:
+        raise ValueError(f"key must be a non-negative integer, got {key!r}")
+
+
+def simulate_runs(horizon: float = 10.0, key: int = 0, *, plant: Plant | None = None,
+                  gains: Gains | None = None, estimators=ESTIMATORS, sensors=SENSORS,
+                  saturation: str = "smooth", x64: bool = True,
+                  progress: bool = True) -> dict[str, dict]:
+    """Simulate the paper scenario for each estimator and sensor.
+
+    Returns ``{label: {"estimator", "sensor", "trajectory", "wall_time_s"}}`` in run order;
+    trajectories hold numpy arrays (float64 when ``x64``), so they outlive the x64 setting.
+    ``plant``/``gains`` default to `paper_plant()`/`paper_gains()`; all runs use
+    ``jax.random.key(key)``, i.e. the same disturbance; ``saturation`` is the
+    `Controller`'s actuator limit ("smooth" or "hard"). The first run of each controller
+    includes its compilation in ``wall_time_s``.
+    """
+    _check_settings(horizon, key)
+    for s in sensors:
+        if s not in SENSORS:
+            raise ValueError(f"sensor must be one of {SENSORS}, got {s!r}")
+    jobs = [(e, s) for s in sensors for e in estimators]
+    runs: dict[str, dict] = {}
+    with jax.enable_x64(x64):
+        plant = paper_plant() if plant is None else plant.replace()
+        gains = paper_gains() if gains is None else gains.replace()
+        scenario = paper_scenario(horizon)
+        ctrls = [Controller(estimator=e, ideal_sensor=(s == "ideal"), saturation=saturation)
+                 for e, s in jobs]
+        bar = tqdm(jobs, desc="fsmc reproduce", unit="run", disable=not progress)
+        for (est, sensor), ctrl in zip(bar, ctrls):
+            bar.set_postfix_str(label(est, sensor))
+            t0 = time.perf_counter()
+            traj = simulate(plant, gains, scenario, controller=ctrl, key=jax.random.key(key))
+            traj = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(traj))
+            runs[label(est, sensor)] = {"estimator": est, "sensor": sensor, "trajectory": traj,
+                                        "wall_time_s": time.perf_counter() - t0}
+        bar.close()
+    return runs
+
+
+def placement_difference(a: Trajectory, b: Trajectory) -> dict[str, float]:
+    """Largest absolute difference between two runs: leg positions ``q`` [m], function
+    coordinates ``phi`` [m], forces [N] and DOB estimates ``d_hat`` [N]."""
+    return {f"max_abs_diff_{name}": float(np.max(np.abs(np.asarray(getattr(a, name))
+                                                         - np.asarray(getattr(b, name)))))
+            for name in ("q", "phi", "force", "d_hat")}
+
+
+def quantisation_kick(plant: Plant, gains: Gains, dt: float, estimator: str) -> np.ndarray:
+    """Leading-order force change (3, 3) [N] caused by a one-quantum step in the measured
+    position: column i holds the change of the three leg forces (before saturation) when leg
+    i's measurement steps by ``plant.quantum`` at one sample, the loop otherwise unchanged.
+
+    The step moves ``q_meas_i`` by ``quantum`` and ``qd_meas_i`` by
+    ``(1 - a_v) * quantum / dt`` (SPEC sec. 2), hence ``sigma`` by ``dsigma = C*dphi +
+    Q*dphid`` (eq. 3) with ``dphi = Tm dq``. Eq. 8 responds with ``-(dsigma/dt + D dsigma)/Q``:
+    the difference term divides a sensor step by ``dt``. A DOB (linear reaching) responds
+    with ``-(C dphid + D dsigma)/Q - g dphid``: it weights the step by ``g`` instead of
+    ``1/dt``. Without compensation only the first term remains. Forces are
+    ``mass_nominal * inv(Tm) @ du`` (eq. 26 map, linear reaching law).
+
+    Example:
+        >>> quantisation_kick(fsmc.paper_plant(), fsmc.paper_gains(), 1e-4, "previous")
+    """
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive number, got {dt!r}")
+    tm = np.asarray(EQ26, dtype=float)
+    tm_inv = np.linalg.inv(tm)
+    mn = np.asarray(plant.mass_nominal, dtype=float)
+    qs = float(plant.quantum)
+    C, Q, D, g = (np.asarray(getattr(gains, n), dtype=float) for n in ("C", "Q", "D", "g"))
+    a_v = np.exp(-np.asarray(gains.g_v, dtype=float) * dt)
+    dq = qs * np.eye(3)  # column i: step on leg i
+    dqd = dq * ((1.0 - a_v) / dt)[:, None]
+    dphi, dphid = tm @ dq, tm @ dqd
+    dsigma = C[:, None] * dphi + Q[:, None] * dphid
+    if estimator == "previous":
+        du = -(dsigma / dt + D[:, None] * dsigma) / Q[:, None]
+    else:
+        du = -(C[:, None] * dphid + D[:, None] * dsigma) / Q[:, None]
+        if estimator == "dob_function":
+            du = du - g[:, None] * dphid
+        elif estimator == "dob_robot":
+            du = du - tm @ (g[:, None] * dqd)  # g per leg
+    return mn[:, None] * (tm_inv @ du)
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.3g}"
+
+
+def metrics_table(records: list[dict]) -> str:
+    """A Markdown table of run records (each with estimator, sensor and the keys of
+    `fsmc.metrics.summary`): errors in nm, forces in N."""
+    head = ("| estimator | sensor | RMS error [nm] | RMS z [nm] | RMS AM3 [nm] | RMS BM2 [nm] "
+            "| max error [nm] | RMS force [N] | chattering [N] | diverged |")
+    rule = "|" + "---|" * (head.count("|") - 1)
+    rows = [head, rule]
+    for r in records:
+        nm = [_fmt(1e9 * r[k]) for k in ("rms_error", "rms_error_z", "rms_error_rot_AM3",
+                                         "rms_error_rot_BM2", "max_error")]
+        rows.append(f"| {r['estimator']} | {r['sensor']} | " + " | ".join(nm)
+                    + f" | {_fmt(r['rms_force'])} | {_fmt(r['chattering'])} | "
+                    + ("yes" if r["diverged"] else "no") + " |")
+    return "\n".join(rows)
+
+
+def _markdown(result: dict) -> str:
+    s = result["settings"]
+    lines = [
+        "# Paper reproduction: function-space SMC of the three-legged manipulator",
+        "",
+        f"Scenario: `fsmc.paper_scenario(horizon={s['horizon']})` (dt = {s['dt']} s, "
+        f"{s['n_steps']} samples; every leg follows 2e-6 sin(t) m; white-noise leg "
+        f"disturbance of std 2 N held 1 ms), key {s['key']} for every run, "
+        f"paper gains and plant, {s['dtype']}. Error: function-space phi - phi_ref of the "
+        "true state (eq. 26); chattering: mean |F_k - F_(k-1)| over samples and legs.",
+        "",
+        metrics_table(result["runs"]),
+        "",
+        "## Robot-space vs function-space DOB",
+        "",
+        "With equal g in every coordinate the two DOB placements are algebraically identical "
+        "(the eq. 26 transform commutes with the filter g/(s+g); SPEC sec. 4). Measured, the "
+        "largest absolute difference between the `dob_robot` and `dob_function` runs:",
+        "",
+        "| sensor | q [m] | phi [m] | force [N] | d_hat [N] |",
+        "|---|---|---|---|---|",
+    ]
+    for sensor, d in result["dob_placement"].items():
+        lines.append(f"| {sensor} | {d['max_abs_diff_q']:.3g} | {d['max_abs_diff_phi']:.3g} | "
+                     f"{d['max_abs_diff_force']:.3g} | {d['max_abs_diff_d_hat']:.3g} |")
+    lines += [
+        "",
+        f"Wall time: {result['wall_time_s']:.1f} s in all "
+        f"({result['simulation_time_s']:.1f} s simulating, compilation included).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def write_figures(runs: dict[str, dict], out_dir: Path, stride: int = PLOT_STRIDE) -> list[str]:
+    """Save the Figs. 2-5 of `FIGURE_ESTIMATORS` and one comparison per sensor as PNGs;
+    returns the file names."""
+    from fsmc import plots  # matplotlib only where figures are drawn
+
+    files = []
+    for est in FIGURE_ESTIMATORS:
+        key = label(est, "quantised")
+        if key not in runs:
+            continue
+        figs = plots.paper_figures(runs[key]["trajectory"], f"{est}: {DESCRIPTIONS[est]}",
+                                   stride=stride)
+        for fig_id, fig in figs.items():
+            name = f"{FIGURE_NAMES[fig_id]}_{est}.png"
+            fig.savefig(out_dir / name, dpi=110)
+            files.append(name)
+    for sensor in SENSORS:
+        trajs = {r["estimator"]: r["trajectory"] for r in runs.values() if r["sensor"] == sensor}
+        if trajs:
+            # dob_robot dashed: with equal g it coincides with dob_function (SPEC sec. 4)
+            fig = plots.comparison(trajs, f"{sensor} position sensor", stride=stride,
+                                   linestyles={"dob_robot": (0, (4, 3))})
+            name = f"comparison_{sensor}.png"
+            fig.savefig(out_dir / name, dpi=110)
+            files.append(name)
+    return files
+
+
+def run_reproduction(out_dir="results/paper", horizon: float = 10.0, key: int = 0,
+                     progress: bool = True, *, x64: bool = True) -> dict:
+    """Run the study, write figures, ``metrics.json`` and ``metrics.md`` to ``out_dir``, and
+    return what ``metrics.json`` holds: ``settings``, ``runs`` (one record per run:
+    estimator, sensor, wall time and `fsmc.metrics.summary`), ``dob_placement`` (per
+    sensor, `placement_difference` of dob_robot vs dob_function), ``files`` and wall times.
+    """
+    _check_settings(horizon, key)
+    start = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with jax.enable_x64(x64):
+        scenario = paper_scenario(horizon)
+        runs = simulate_runs(horizon, key, x64=x64, progress=progress)
+        sim_time = time.perf_counter() - start
+        records = [{"estimator": r["estimator"], "sensor": r["sensor"],
+                    "wall_time_s": r["wall_time_s"], **metrics.summary(r["trajectory"])}
+                   for r in runs.values()]
+    placement = {
+        s: placement_difference(runs[label("dob_robot", s)]["trajectory"],
+                                runs[label("dob_function", s)]["trajectory"])
+        for s in SENSORS
+    }
+    files = write_figures(runs, out)
+    result = {
+        "settings": {
+            "horizon": float(horizon), "key": int(key), "dt": float(scenario.dt),
+            "n_steps": scenario.n_steps, "dtype": "float64" if x64 else "float32",
+            "estimators": list(ESTIMATORS), "sensors": list(SENSORS),
+            "plot_stride": PLOT_STRIDE, "jax": jax.__version__,
+            "backend": jax.default_backend(), "python": platform.python_version(),
+        },
+        "runs": records,
+        "dob_placement": placement,
+        "files": files + ["metrics.json", "metrics.md"],
+        "simulation_time_s": sim_time,
+        "wall_time_s": time.perf_counter() - start,
+    }
+    (out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
+    (out / "metrics.md").write_text(_markdown(result))
+    return result

@@ -1,0 +1,127 @@
+"""Batch sweeps: many gain sets x many disturbance draws, chunked and sharded over devices.
+
+The gains axis is split into fixed-size chunks (bounded memory, one compilation); each chunk
+is laid out over all `jax.devices()` along a one-axis mesh, so XLA runs the independent
+rollouts of each device's share in parallel. Results come back as NumPy arrays.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from fsmc.controller import Controller
+from fsmc.environment import Environment
+from fsmc.evaluate import check_metrics, rollout_metrics
+from fsmc.gains import Gains
+from fsmc.plant import Plant
+from fsmc.scenario import Scenario
+from fsmc.validate import check_environment, check_gains, check_plant, check_scenario
+
+
+def batch_gains(**axes) -> Gains:
+    """A gains batch from the paper gains with the named fields varied together.
+
+    Each keyword is a 1-D array of length B (same value in all three coordinates) or a (B, 3)
+    array; the other fields keep their paper values.
+
+    Example:
+        >>> C, D = np.meshgrid(np.geomspace(3, 300, 8), np.geomspace(5, 500, 8))
+        >>> gb = fsmc.batch_gains(C=C.ravel(), D=D.ravel())     # 64 gain sets
+    """
+    from fsmc.gains import paper_gains
+
+    base = paper_gains()
+    sizes = {k: np.shape(v)[0] for k, v in axes.items()}
+    if len(set(sizes.values())) > 1:
+        raise ValueError(f"batch_gains axes must have equal lengths, got {sizes}")
+    b = next(iter(sizes.values())) if sizes else 1
+    fields = {}
+    for name in base._shapes:
+        if name in axes:
+            v = jnp.asarray(axes[name], dtype=float)
+            fields[name] = jnp.broadcast_to(v[:, None], (b, 3)) if v.ndim == 1 else v
+        else:
+            fields[name] = jnp.broadcast_to(getattr(base, name)[None, :], (b, 3))
+    return Gains(**fields)
+
+
+def _check_keys(keys) -> int:
+    shape = np.shape(keys)
+    typed = jax.dtypes.issubdtype(getattr(keys, "dtype", None), jax.dtypes.prng_key)
+    if (typed and len(shape) != 1) or (not typed and (len(shape) != 2 or shape[1] != 2)):
+        raise ValueError(
+            f"keys must be a 1-D batch of PRNG keys (jax.random.split(key, K)), got shape {shape}"
+        )
+    return shape[0]
+
+
+def _mesh() -> Mesh:
+    return Mesh(np.asarray(jax.devices()), ("batch",))
+
+
+@functools.partial(jax.jit, static_argnames=("controller", "metrics"))
+def _chunk(gains, plant, scenario, keys, environment, controller, metrics):
+    def per_gain(g):
+        def per_key(k):
+            out = rollout_metrics(plant, g, scenario, k, environment, controller,
+                                  segment=scenario.n_steps)
+            return {m: out[m] for m in metrics}
+
+        return jax.vmap(per_key)(keys)
+
+    return jax.vmap(per_gain)(gains)
+
+
+def sweep(plant: Plant, gains_batch: Gains, scenario: Scenario, *,
+          controller: Controller = Controller(), keys: jax.Array,
+          metrics: Sequence[str] = ("rms_error",), environment: Environment | None = None,
+          chunk_size: int | None = None, progress: bool = True) -> dict[str, np.ndarray]:
+    """Metrics of every gain set in ``gains_batch`` (leading axis B) under every key (K,).
+
+    Returns a dict metric name -> array (B, K); ``"rms_error"`` is always included, and
+    ``"diverged"`` flags runs that left the finite region. The batch is processed in chunks
+    of ``chunk_size`` gain sets (default: about 2048 rollouts per chunk), each sharded over
+    all devices.
+
+    Example:
+        >>> out = fsmc.sweep(plant, fsmc.batch_gains(C=[10., 30., 90.]), scenario,
+        ...                  keys=jax.random.split(jax.random.key(0), 4))
+        >>> out["rms_error"].shape
+        (3, 4)
+    """
+    metrics = tuple(dict.fromkeys(("rms_error",) + check_metrics(metrics) + ("diverged",)))
+    if not isinstance(controller, Controller):
+        raise ValueError(f"controller must be a fsmc.Controller, got {type(controller).__name__}")
+    check_plant(plant)
+    check_gains(gains_batch, batch_ndim=1)
+    check_scenario(scenario)
+    check_environment(environment)
+    n_keys = _check_keys(keys)
+    b = gains_batch.C.shape[0]
+    n_dev = jax.device_count()
+    if chunk_size is None:
+        chunk_size = max(1, 2048 // max(n_keys, 1))
+    if not isinstance(chunk_size, int) or chunk_size < 1:
+        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+    chunk_size = min(chunk_size, b)
+    chunk_size = -(-chunk_size // n_dev) * n_dev  # a multiple of the device count
+    sharding = NamedSharding(_mesh(), PartitionSpec("batch"))
+
+    from tqdm.auto import tqdm
+
+    results: dict[str, list[np.ndarray]] = {m: [] for m in metrics}
+    starts = range(0, b, chunk_size)
+    for start in tqdm(starts, desc="sweep", unit="chunk", disable=not progress or len(starts) < 2):
+        idx = np.minimum(np.arange(start, start + chunk_size), b - 1)  # pad with the last set
+        part = jax.tree_util.tree_map(lambda a: jax.device_put(a[idx], sharding), gains_batch)
+        out = _chunk(part, plant, scenario, keys, environment, controller, metrics)
+        valid = min(chunk_size, b - start)
+        for m in metrics:
+            results[m].append(np.asarray(out[m])[:valid])
+    return {m: np.concatenate(v, axis=0) for m, v in results.items()}

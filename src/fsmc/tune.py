@@ -1,0 +1,369 @@
+"""Gradient tuning of the gains over ensembles of disturbances and plant variations.
+
+The tuner works in two stages, because a bare gradient loop from the paper gains is easily
+beaten by random search on this problem (the quantised sensor makes the landscape rugged and
+its useful region spans decades):
+
+1. **Screening**: a scrambled Halton design of ``screen`` gain sets, log-uniform over
+   0.1x-10x of ``gains0`` in the tuned fields (one value per field), is evaluated on one
+   training ensemble through the batched rollout; the best ``candidates`` go on.
+2. **Refinement**: every candidate is refined in parallel by gradient steps on the robust
+   loss ``log(risk(objective over the ensemble))`` with fresh disturbance keys each step, in
+   an unconstrained parameterisation (log gains; logit for alpha), with a per-candidate
+   optax optimiser (default: clipping plus Adam with an exponentially decaying step).
+
+The refined candidates (and the best screened point) are compared on a fixed selection
+ensemble, the winner is evaluated on held-out keys. ``simulations`` counts rollouts spent by
+tuning (a rollout whose gradient is taken counts as 3); held-out evaluations are not counted.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from fsmc.checkpoint import Checkpointer, fingerprint
+from fsmc.controller import Controller
+from fsmc.environment import Environment
+from fsmc.evaluate import METRICS, rollout_metrics
+from fsmc.gains import Gains
+from fsmc.objectives import Objective, make_objective, parse_risk, risk_reduce
+from fsmc.plant import Plant
+from fsmc.scenario import Scenario
+from fsmc.validate import check_environment, check_gains, check_plant, check_scenario
+from fsmc.tune_result import TuneResult
+
+TUNABLE = ("C", "D", "Q", "g", "g_v", "rho", "alpha", "Gamma", "K_f")
+SPREAD_FIELDS = ("mass", "viscous", "coulomb", "gravity_load")
+
+
+# ---------------------------------------------------------------- parameterisation
+
+def to_unconstrained(name: str, value: jax.Array) -> jax.Array:
+    if name == "alpha":
+        return jnp.log(value) - jnp.log1p(-value)
+    return jnp.log(value)
+
+
+def from_unconstrained(name: str, x: jax.Array) -> jax.Array:
+    if name == "alpha":
+        return jax.nn.sigmoid(x)
+    return jnp.exp(x)
+
+
+def apply_params(gains: Gains, params: tuple[str, ...], x: jax.Array) -> Gains:
+    """Gains with the tuned fields set from unconstrained ``x`` (len(params), 3)."""
+    return gains.replace(**{p: from_unconstrained(p, x[i]) for i, p in enumerate(params)})
+
+
+def gains_vector(gains: Gains, params: tuple[str, ...]) -> jax.Array:
+    return jnp.stack([to_unconstrained(p, getattr(gains, p)) for p in params])
+
+
+# ---------------------------------------------------------------- ensembles
+
+def perturb_plant(plant: Plant, key: jax.Array, spread: float) -> Plant:
+    """The plant with mass, friction and gravity load scaled by U(1-s, 1+s) per leg."""
+    if spread == 0.0:
+        return plant
+    keys = jax.random.split(key, len(SPREAD_FIELDS))
+    return plant.replace(**{
+        f: getattr(plant, f) * jax.random.uniform(k, (3,), plant.mass.dtype, 1 - spread, 1 + spread)
+        for f, k in zip(SPREAD_FIELDS, keys)
+    })
+
+
+def member_keys(stream: jax.Array, index: int | jax.Array, size: int) -> jax.Array:
+    """Disturbance keys of ensemble ``index`` of a stream (steps >= 0; -1 screening, -2 selection)."""
+    return jax.random.split(jax.random.fold_in(stream, index + 2), size)
+
+
+def halton(n: int, dim: int, seed: int) -> np.ndarray:
+    """Scrambled (random-shift) Halton points in [0, 1)^dim."""
+    primes = [2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53][:dim]
+    if len(primes) < dim:
+        raise ValueError(f"halton supports at most 16 dimensions, got {dim}")
+    out = np.empty((n, dim))
+    for j, b in enumerate(primes):
+        for i in range(n):
+            f, r, k = 1.0, 0.0, i + 1
+            while k > 0:
+                f /= b
+                r += f * (k % b)
+                k //= b
+            out[i, j] = r
+    shift = np.random.default_rng(seed).uniform(size=dim)
+    return (out + shift) % 1.0
+
+
+def box_points(gains0: Gains, params: tuple[str, ...], u: np.ndarray) -> np.ndarray:
+    """Unconstrained vectors (n, len(params), 3) from unit points: log-uniform 0.1x..10x."""
+    x0 = np.asarray(gains_vector(gains0, params))  # (P, 3)
+    scale = np.array([1.0 if p == "alpha" else math.log(10.0) for p in params])
+    offs = (2.0 * u - 1.0) * scale[None, :]  # one value per field, all coordinates
+    return x0[None, :, :] + offs[:, :, None]
+
+
+# ---------------------------------------------------------------- the study's rollouts
+
+class Study:
+    """The pure, jitted pieces shared by `tune` and `random_search`."""
+
+    def __init__(self, plant, gains0, scenario, controller, environment, params, objective,
+                 risk, ensemble, plant_spread):
+        self.plant, self.gains0, self.scenario = plant, gains0, scenario
+        self.controller, self.environment = controller, environment
+        self.params, self.objective, self.risk = params, objective, risk
+        self.ensemble, self.plant_spread = ensemble, plant_spread
+
+    def member_losses(self, x, keys):
+        """Objective of one unconstrained vector under each key: (len(keys),)."""
+        gains = apply_params(self.gains0, self.params, x)
+
+        def one(k):
+            kd, kp = jax.random.split(k)
+            plant = perturb_plant(self.plant, kp, self.plant_spread)
+            return self.objective(plant, gains, self.scenario, kd, self.environment, self.controller)
+
+        return jax.vmap(one)(keys)
+
+    def loss(self, x, keys):
+        """The robust training loss: log of the risk over ensemble members."""
+        return jnp.log(risk_reduce(self.member_losses(x, keys), self.risk))
+
+    @functools.cached_property
+    def batch_loss(self):
+        """Risk loss of a batch of vectors (B, P, 3) under shared keys -> (B,)."""
+        return jax.jit(jax.vmap(self.loss, in_axes=(0, None)))
+
+    def metrics_fn(self, metrics):
+        def per(x, key):
+            kd, kp = jax.random.split(key)
+            plant = perturb_plant(self.plant, kp, self.plant_spread)
+            gains = apply_params(self.gains0, self.params, x)
+            out = rollout_metrics(plant, gains, self.scenario, kd, self.environment,
+                                  self.controller, segment=self.scenario.n_steps)
+            return {m: out[m] for m in metrics}
+
+        return jax.jit(jax.vmap(per, in_axes=(None, 0)))
+
+    def holdout_report(self, x, keys) -> dict:
+        """Mean metrics and the risk-reduced objective on held-out keys."""
+        metrics = tuple(m for m in METRICS)
+        out = self.metrics_fn(metrics)(x, keys)
+        losses = self.member_losses(x, keys)
+        report = {m: float(jnp.mean(out[m])) for m in metrics}
+        report["objective"] = float(risk_reduce(losses, self.risk))
+        report["objective_members"] = [float(v) for v in losses]
+        return report
+
+
+def _chunked(fn, xs: np.ndarray, keys, chunk: int = 64) -> np.ndarray:
+    out = [np.asarray(fn(jnp.asarray(xs[i:i + chunk]), keys)) for i in range(0, len(xs), chunk)]
+    return np.concatenate(out)
+
+
+# ---------------------------------------------------------------- public entry points
+
+def _check_common(plant, gains0, scenario, controller, environment, params, ensemble,
+                  plant_spread, holdout, steps):
+    if not isinstance(controller, Controller):
+        raise ValueError(f"controller must be a fsmc.Controller, got {type(controller).__name__}")
+    check_plant(plant)
+    check_gains(gains0)
+    check_scenario(scenario)
+    check_environment(environment)
+    params = tuple(params)
+    if not params:
+        raise ValueError("params must name at least one gain to tune")
+    for p in params:
+        if p not in TUNABLE:
+            raise ValueError(f"params: {p!r} is not a tunable gain; choose from {TUNABLE}")
+        if p != "alpha" and np.any(np.asarray(getattr(gains0, p)) <= 0):
+            raise ValueError(
+                f"params: gains0.{p} = {np.asarray(getattr(gains0, p))} must be positive to be "
+                "tuned (log parameterisation); start from a small positive value"
+            )
+    if len(set(params)) != len(params):
+        raise ValueError(f"params has duplicates: {params}")
+    for name, v, lo in (("ensemble", ensemble, 1), ("holdout", holdout, 1), ("steps", steps, 0)):
+        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
+            raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+    if not (isinstance(plant_spread, (int, float)) and 0.0 <= plant_spread < 1.0):
+        raise ValueError(f"plant_spread must be in [0, 1), got {plant_spread!r}")
+    return params
+
+
+def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
+         controller: Controller = Controller(),
+         params: Sequence[str] = ("C", "D", "g", "g_v"),
+         objective: str | Callable | Sequence[str] = "rms_error",
+         weights: Sequence[float] | dict | None = None, risk: str = "mean",
+         ensemble: int = 8, plant_spread: float = 0.0, steps: int = 100,
+         optimizer: optax.GradientTransformation | None = None, key: jax.Array | None = None,
+         holdout: int = 16, checkpoint_dir: str | None = None, progress: bool = True,
+         screen: int = 64, candidates: int = 4, learning_rate: float = 0.05,
+         checkpoint_every: int = 5, environment: Environment | None = None) -> TuneResult:
+    """Tune ``params`` of ``gains0`` for a robust objective; returns a `TuneResult`.
+
+    ``objective``: a metric name (``rms_error``, ``max_error``, ``rms_force``/``effort``,
+    ``chattering``, ``force_error``), several names combined by ``weights``, or a callable
+    ``Trajectory -> scalar``. ``risk``: ``"mean"``, ``"max"`` or ``"cvar:ALPHA"`` over the
+    ``ensemble`` members (fresh disturbance keys every step; ``plant_spread`` perturbs mass,
+    friction and gravity load per member by U(1-s, 1+s)). ``holdout`` keys, disjoint from the
+    training stream, are evaluated before and after. With ``checkpoint_dir`` the run saves
+    itself atomically every ``checkpoint_every`` steps and resumes from there when called again
+    (more ``steps`` continue it).
+
+    Example:
+        >>> res = fsmc.tune(plant, fsmc.paper_gains(), fsmc.paper_scenario(horizon=1.0),
+        ...                 steps=30, key=jax.random.key(0))
+        >>> res.holdout_after["rms_error"] < res.holdout_before["rms_error"]
+    """
+    params = _check_common(plant, gains0, scenario, controller, environment, params, ensemble,
+                           plant_spread, holdout, steps)
+    for name, v in (("screen", screen), ("candidates", candidates), ("checkpoint_every", checkpoint_every)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+    if candidates > screen + 1:
+        raise ValueError(f"candidates={candidates} exceeds screen + 1 = {screen + 1}")
+    if not (isinstance(learning_rate, (int, float)) and learning_rate > 0):
+        raise ValueError(f"learning_rate must be positive, got {learning_rate!r}")
+    obj = make_objective(objective, weights)
+    risk_spec = parse_risk(risk)
+    if key is None:
+        key = jax.random.key(0)
+    train_stream, holdout_key, screen_seed = jax.random.split(key, 3)
+    study = Study(plant, gains0, scenario, controller, environment, params, obj, risk_spec,
+                  ensemble, float(plant_spread))
+    if optimizer is None:
+        schedule = optax.exponential_decay(learning_rate, transition_steps=50, decay_rate=0.5)
+        optimizer = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(schedule))
+
+    ckpt = None
+    if checkpoint_dir is not None:
+        ckpt = Checkpointer(checkpoint_dir, fingerprint(
+            plant=plant, gains0=gains0, scenario=scenario, controller=repr(controller),
+            environment=environment, params=params, objective=obj.name, risk=risk,
+            ensemble=ensemble, plant_spread=float(plant_spread), key=jax.random.key_data(key)
+            if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key,
+            holdout=holdout, screen=screen, candidates=candidates))
+    state = ckpt.load() if ckpt is not None else None
+
+    # Stage 1: screening (or its saved result).
+    if state is None:
+        u = halton(screen, len(params), int(jax.random.randint(screen_seed, (), 0, 2**31 - 1)))
+        pts = np.concatenate([np.asarray(gains_vector(gains0, params))[None], box_points(gains0, params, u)])
+        screen_keys = member_keys(train_stream, -1, ensemble)
+        scores = _chunked(study.batch_loss, pts, screen_keys)
+        scores = np.where(np.isfinite(scores), scores, np.inf)
+        order = np.argsort(scores, kind="stable")[:candidates]
+        x = jnp.asarray(pts[order])
+        opt_state = jax.vmap(optimizer.init)(x)
+        state = dict(step=0, x=x, opt_state=opt_state, history=np.zeros((0, candidates)),
+                     x_history=np.zeros((0,) + x.shape), screen_points=pts, screen_scores=scores,
+                     start=np.asarray(x), simulations=len(pts) * ensemble)
+        if ckpt is not None:
+            ckpt.save(state)
+    else:
+        state["opt_state"] = jax.tree_util.tree_unflatten(
+            jax.tree_util.tree_structure(jax.vmap(optimizer.init)(state["x"])), state["opt_state"])
+    if state["step"] > steps:
+        raise ValueError(f"checkpoint in {checkpoint_dir} is at step {state['step']}, beyond steps={steps}")
+
+    # Stage 2: parallel gradient refinement.
+    @jax.jit
+    def train_step(x, opt_state, step):
+        keys = member_keys(train_stream, step, ensemble)
+        loss, grad = jax.vmap(jax.value_and_grad(study.loss), in_axes=(0, None))(x, keys)
+        grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
+        updates, opt_state = jax.vmap(optimizer.update)(grad, opt_state, x)
+        return optax.apply_updates(x, updates), opt_state, loss
+
+    from tqdm.auto import tqdm
+
+    x, opt_state = state["x"], state["opt_state"]
+    hist, xhist = list(state["history"]), list(state["x_history"])
+    bar = tqdm(total=steps, initial=state["step"], desc="tune", unit="step", disable=not progress)
+    for step in range(state["step"], steps):
+        x, opt_state, loss = train_step(x, opt_state, jnp.int32(step))
+        hist.append(np.asarray(loss))
+        xhist.append(np.asarray(x))
+        bar.update(1)
+        bar.set_postfix(loss=f"{float(np.min(hist[-1])):.3f}")
+        done = step + 1
+        if ckpt is not None and (done % checkpoint_every == 0 or done == steps):
+            ckpt.save(dict(state, step=done, x=x, opt_state=opt_state, history=np.asarray(hist),
+                           x_history=np.asarray(xhist)))
+    bar.close()
+    n_done = steps
+    simulations = int(state["simulations"]) + 3 * n_done * candidates * ensemble
+
+    # Selection among refined candidates and the best screened point, on fixed keys.
+    finals = np.concatenate([np.asarray(x), np.asarray(state["start"][:1])])
+    sel_scores = np.asarray(study.batch_loss(jnp.asarray(finals), member_keys(train_stream, -2, ensemble)))
+    simulations += len(finals) * ensemble
+    best = int(np.nanargmin(np.where(np.isfinite(sel_scores), sel_scores, np.inf)))
+    x_best = jnp.asarray(finals[best])
+
+    hold_keys = jax.random.split(holdout_key, holdout)
+    x0 = gains_vector(gains0, params)
+    return TuneResult(
+        gains=apply_params(gains0, params, x_best),
+        history=np.min(np.asarray(hist), axis=1) if hist else np.zeros(0),
+        history_candidates=np.asarray(hist).reshape(-1, candidates),
+        gains_history={p: np.exp(np.asarray(xhist)[:, :, i, :]) if p != "alpha"
+                       else 1 / (1 + np.exp(-np.asarray(xhist)[:, :, i, :]))
+                       for i, p in enumerate(params)} if xhist else {},
+        holdout_before=study.holdout_report(x0, hold_keys),
+        holdout_after=study.holdout_report(x_best, hold_keys),
+        simulations=simulations,
+        params=params,
+        selected=("refined", best) if best < candidates else ("screened", 0),
+        screen_scores=np.asarray(state["screen_scores"]),
+    )
+
+
+def random_search(plant: Plant, gains0: Gains, scenario: Scenario, *,
+                  controller: Controller = Controller(),
+                  params: Sequence[str] = ("C", "D", "g", "g_v"),
+                  objective: str | Callable | Sequence[str] = "rms_error",
+                  weights=None, risk: str = "mean", ensemble: int = 8,
+                  plant_spread: float = 0.0, simulations: int = 512,
+                  key: jax.Array | None = None, holdout: int = 16,
+                  environment: Environment | None = None) -> TuneResult:
+    """The baseline: ``simulations // ensemble`` gain sets drawn log-uniformly over
+    0.1x-10x of ``gains0`` (independently per field and coordinate), each scored on one
+    training ensemble; the best is evaluated on the same held-out keys as `tune` with ``key``.
+    """
+    params = _check_common(plant, gains0, scenario, controller, environment, params, ensemble,
+                           plant_spread, holdout, 0)
+    obj = make_objective(objective, weights)
+    risk_spec = parse_risk(risk)
+    if key is None:
+        key = jax.random.key(0)
+    train_stream, holdout_key, _ = jax.random.split(key, 3)
+    study = Study(plant, gains0, scenario, controller, environment, params, obj, risk_spec,
+                  ensemble, float(plant_spread))
+    n = max(1, simulations // ensemble)
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(jax.random.fold_in(train_stream, 7))).ravel())
+    x0 = np.asarray(gains_vector(gains0, params))
+    scale = np.array([1.0 if p == "alpha" else math.log(10.0) for p in params])[:, None]
+    pts = x0[None] + rng.uniform(-1.0, 1.0, size=(n,) + x0.shape) * scale[None]
+    scores = _chunked(study.batch_loss, pts, member_keys(train_stream, -1, ensemble))
+    best = int(np.argmin(np.where(np.isfinite(scores), scores, np.inf)))
+    hold_keys = jax.random.split(holdout_key, holdout)
+    x_best = jnp.asarray(pts[best])
+    return TuneResult(
+        gains=apply_params(gains0, params, x_best), history=np.sort(scores)[:1],
+        history_candidates=np.zeros((0, 1)), gains_history={},
+        holdout_before=study.holdout_report(jnp.asarray(x0), hold_keys),
+        holdout_after=study.holdout_report(x_best, hold_keys), simulations=n * ensemble,
+        params=params, selected=("random", best), screen_scores=scores,
+    )
