@@ -38,6 +38,14 @@ def non_negative_int(text: str) -> int:
     return value
 
 
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    value = non_negative_int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
 def _add_reproduce(subparsers) -> None:
     p = subparsers.add_parser(
         "reproduce",
@@ -72,7 +80,97 @@ def _run_reproduce(args) -> int:
     return 0
 
 
-SUBCOMMANDS = (_add_reproduce,)
+def _add_tune(subparsers) -> None:
+    p = subparsers.add_parser(
+        "tune",
+        help="run a tuning study (default tuning/paper.toml): result.json and figures",
+        description="Tune the gains of a study (TOML), compare paper gains, random search at "
+        "equal simulations and the tuned gains on held-out disturbances. Interrupted runs "
+        "resume from DIR/checkpoint.",
+    )
+    p.add_argument("study", nargs="?", default=None, metavar="STUDY.toml",
+                   help="study file (default: tuning/paper.toml)")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="output folder (default: results/tune/<study name>)")
+    p.add_argument("--steps", type=non_negative_int, default=None, metavar="N",
+                   help="refinement steps (overrides the study)")
+    p.add_argument("--horizon", type=positive_float, default=None, metavar="SECONDS",
+                   help="rollout horizon (overrides the study)")
+    p.add_argument("--seed", type=non_negative_int, default=None, metavar="INT",
+                   help="study seed (overrides the study)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_run_tune, parser=p)
+
+
+def _run_tune(args) -> int:
+    from pathlib import Path
+
+    from fsmc import jobs, study as fstudy
+
+    try:
+        st = fstudy.load(args.study, steps=args.steps, horizon=args.horizon, seed=args.seed)
+        st.scenario()  # the scenario's own checks (horizon vs dt) before any run
+    except ValueError as err:
+        args.parser.error(str(err))
+    name = Path(args.study).stem if args.study else "paper"
+    out = args.out or f"results/tune/{name}"
+    r = jobs.run_tune_study(st, out, progress=not args.no_progress)
+    h = r["holdout"]
+    print(f"held-out RMS error: paper {h['paper']['rms_error']:.3e} m, random search "
+          f"{h['random_search']['rms_error']:.3e} m, tuned {h['tuned']['rms_error']:.3e} m "
+          f"({r['simulations']['tuned']} simulations each)")
+    print(f"wrote {len(r['files'])} files to {out}")
+    return 0
+
+
+def _add_sweep(subparsers) -> None:
+    p = subparsers.add_parser(
+        "sweep",
+        help="sweep gains over a grid on the paper scenario: heatmaps and raw numbers",
+        description="Evaluate the paper scenario over the outer product of log-spaced gain "
+        "grids and several disturbance keys; write sweep.npz, sweep.json and heatmaps.",
+    )
+    p.add_argument("--grid", action="append", default=None, metavar="NAME=LO:HI:N",
+                   help="a log-spaced axis, repeatable (default: C=3:300:12 D=5:500:12)")
+    p.add_argument("--out", default="results/sweep", metavar="DIR",
+                   help="output folder (default: %(default)s)")
+    p.add_argument("--horizon", type=positive_float, default=10.0, metavar="SECONDS",
+                   help="simulated time per run (default: %(default)s)")
+    p.add_argument("--keys", type=positive_int, default=4, metavar="K",
+                   help="disturbance keys per gain set (default: %(default)s)")
+    p.add_argument("--estimator", default="dob_function",
+                   choices=("previous", "dob_function", "dob_robot", "none"))
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_sweep, parser=p)
+
+
+def _run_sweep(args) -> int:
+    from fsmc import jobs
+    from fsmc.controller import Controller
+    from fsmc.scenario import paper_scenario
+
+    try:
+        grid = jobs.parse_grid(args.grid or ["C=3:300:12", "D=5:500:12"])
+        paper_scenario(args.horizon)
+    except ValueError as err:
+        args.parser.error(str(err))
+    s = jobs.run_sweep(grid, args.out, horizon=args.horizon, keys=args.keys,
+                       controller=Controller(estimator=args.estimator),
+                       progress=not args.no_progress)
+    best = ", ".join(f"{k}={v:.4g}" for k, v in s["best"]["gains"].items())
+    print(f"{s['configurations']} gain sets x {args.keys} keys in {s['wall_time_s']:.1f} s; "
+          f"best mean RMS error {s['best']['rms_error']:.3e} m at {best}")
+    print(f"wrote {len(s['files'])} files to {args.out}")
+    return 0
+
+
+def _add_bench(subparsers) -> None:
+    from fsmc import bench
+
+    bench.add_parser(subparsers)
+
+
+SUBCOMMANDS = (_add_reproduce, _add_tune, _add_sweep, _add_bench)
 
 
 def build_parser() -> argparse.ArgumentParser:

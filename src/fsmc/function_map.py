@@ -14,6 +14,7 @@ checked here: a rank-deficient map raises `ValueError` naming its rank.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable
 
 import jax
@@ -33,6 +34,30 @@ def _check_rank(matrix: np.ndarray, what: str) -> None:
             f"{what} has rank {rank}, but rank {n} is needed for a unique control "
             f"(paper sec. 3: rank(Q_Phi J) = n); got {matrix.tolist()}"
         )
+
+
+def _matvec(matrix: tuple[tuple[float, ...], ...], v: jax.Array) -> jax.Array:
+    """``matrix @ v`` for a constant matrix, as sums of v's entries scaled by Python floats.
+
+    The same products and sums as the dot, but elementwise: under `jax.vmap` a dot of a
+    (B, 3) batch with a 3x3 matrix is a small matmul that XLA:CPU runs several times slower
+    than the fused elementwise form (see the README, "Performance").
+    """
+    rows = []
+    for row in matrix:
+        acc = None
+        for c, j in ((c, j) for j, c in enumerate(row) if c != 0.0):
+            x = v[..., j]
+            if acc is None:
+                acc = x if c == 1.0 else (-x if c == -1.0 else c * x)
+            elif c == 1.0:
+                acc = acc + x
+            elif c == -1.0:
+                acc = acc - x
+            else:
+                acc = acc + c * x
+        rows.append(acc)
+    return jnp.stack(rows, axis=-1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,10 +105,14 @@ class FunctionMap:
     def _inv(self, like: jax.Array) -> jax.Array:
         return jnp.asarray(np.linalg.inv(np.asarray(self.matrix)), dtype=like.dtype)
 
+    @functools.cached_property
+    def _inv_matrix(self) -> tuple[tuple[float, ...], ...]:
+        return tuple(tuple(float(x) for x in r) for r in np.linalg.inv(np.asarray(self.matrix)))
+
     def phi(self, q: jax.Array) -> jax.Array:
         """Function coordinates (3,) of leg positions q (3,)."""
         if self.is_linear:
-            return self._mat(q) @ q
+            return _matvec(self.matrix, q)
         return self.phi_fn(q)
 
     def jacobian(self, q: jax.Array) -> jax.Array:
@@ -95,13 +124,13 @@ class FunctionMap:
     def velocity(self, q: jax.Array, qd: jax.Array) -> jax.Array:
         """phid = J(q) qd."""
         if self.is_linear:
-            return self._mat(q) @ qd
+            return _matvec(self.matrix, qd)
         return jax.jvp(self.phi_fn, (q,), (qd,))[1]
 
     def acceleration(self, q: jax.Array, qd: jax.Array, qdd: jax.Array) -> jax.Array:
         """phidd = J(q) qdd + Jdot(q, qd) qd."""
         if self.is_linear:
-            return self._mat(q) @ qdd
+            return _matvec(self.matrix, qdd)
         return self.velocity(q, qdd) + self.curvature(q, qd)
 
     def curvature(self, q: jax.Array, qd: jax.Array) -> jax.Array:
@@ -118,7 +147,7 @@ class FunctionMap:
     def to_robot(self, q: jax.Array, u: jax.Array) -> jax.Array:
         """Solve J(q) x = u for x (3,): function-space back to leg space."""
         if self.is_linear:
-            return self._inv(u) @ u
+            return _matvec(self._inv_matrix, u)
         return jnp.linalg.solve(self.jacobian(q), u)
 
     def check_rank_at(self, q) -> None:

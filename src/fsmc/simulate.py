@@ -46,6 +46,7 @@ class State(NamedTuple):
     sigma_prev: jax.Array  # (3,) sliding variable of the previous sample (eq. 8)
     z: jax.Array  # (3,) DOB filter state: m/s^2 (function) or N (robot)
     theta: jax.Array  # (3,) force-loop integral of eq. 13
+    z_load: jax.Array  # (3,) modelled gravity + friction through the DOB filter, DOB units
     diverged: jax.Array  # () bool, set once the state left the finite, |q| <= 1 m region
 
 
@@ -152,7 +153,7 @@ def init(params: Params, scenario: Scenario, ctrl: Controller) -> State:
         z = dob_initial(gains.g, plant.mass_nominal * qd_meas)
     else:
         z = zeros
-    return State(q0, qd0, q_meas, qd_meas, zeros, zeros, z, zeros, jnp.asarray(False))
+    return State(q0, qd0, q_meas, qd_meas, zeros, zeros, z, zeros, zeros, jnp.asarray(False))
 
 
 def make_step(ctrl: Controller, n_sub: int, dis_hold: int):
@@ -176,12 +177,16 @@ def make_step(ctrl: Controller, n_sub: int, dis_hold: int):
             d_hat_phi = fm.to_function(q_m, d_hat_f / mn)
         else:
             d_hat_f = d_hat_phi = zeros
+        # Modelled leg loads (gravity, friction) [N]: the reaction-force observer removes them
+        # from the DOB estimate after the same low-pass filter, so that the estimate's lag
+        # on friction is not read as contact force.
+        load = plant.gravity_load + plant.viscous * qd_m + plant.coulomb * jnp.tanh(qd_m / plant.v_s)
         if ctrl.force_sensor == "ideal":
             f_meas = f_true
+        elif ctrl.estimator == "dob_function":
+            f_meas = mn * fm.to_robot(q_m, d_hat_phi - state.z_load)
         else:
-            # Reaction-force observer: the DOB estimate less the modelled load and friction.
-            friction = plant.viscous * qd_m + plant.coulomb * jnp.tanh(qd_m / plant.v_s)
-            f_meas = d_hat_f - plant.gravity_load - friction
+            f_meas = d_hat_f - state.z_load
         in_contact = jnp.sum(f_meas) > ctrl.contact_threshold
         # eq. 13: the interaction force g_ij is zero without contact (an observer reads its own
         # transients and lag as force), and theta integrates the force error only in contact
@@ -214,6 +219,13 @@ def make_step(ctrl: Controller, n_sub: int, dis_hold: int):
             z = dob_update(state.z, gains.g, dt, force, mn * qd_m)
         else:
             z = state.z
+        if ctrl.force_sensor == "observer":
+            # the DOB's filter, input and timing, applied to the modelled loads
+            a = jnp.exp(-gains.g * dt)
+            load_in = fm.to_function(q_m, load / mn) if ctrl.estimator == "dob_function" else load
+            z_load = a * state.z_load + (1.0 - a) * load_in
+        else:
+            z_load = state.z_load
 
         # The legs over one sample, then the measurement of sample k + 1.
         f_dis = inputs.f_dis + params.dis_std * params.noise[k // dis_hold]
@@ -229,7 +241,7 @@ def make_step(ctrl: Controller, n_sub: int, dis_hold: int):
             jnp.abs(q) > DIVERGENCE_LIMIT
         )
         diverged = state.diverged | bad
-        new = State(q, qd, q_meas, qd_meas, force, sigma, z, theta, diverged)
+        new = State(q, qd, q_meas, qd_meas, force, sigma, z, theta, z_load, diverged)
         new = jax.tree_util.tree_map(lambda old, nw: jnp.where(diverged, old, nw), state, new)
         new = new._replace(diverged=diverged)
 

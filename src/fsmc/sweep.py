@@ -61,6 +61,16 @@ def _check_keys(keys) -> int:
     return shape[0]
 
 
+def _fetch(x: jax.Array) -> np.ndarray:
+    """All of ``x`` as a NumPy array on this host, also when it spans several processes
+    (under `jax.distributed` each process holds only its devices' shards)."""
+    if x.is_fully_addressable:
+        return np.asarray(x)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+
 def _mesh() -> Mesh:
     return Mesh(np.asarray(jax.devices()), ("batch",))
 
@@ -123,5 +133,5 @@ def sweep(plant: Plant, gains_batch: Gains, scenario: Scenario, *,
         out = _chunk(part, plant, scenario, keys, environment, controller, metrics)
         valid = min(chunk_size, b - start)
         for m in metrics:
-            results[m].append(np.asarray(out[m])[:valid])
+            results[m].append(_fetch(out[m])[:valid])
     return {m: np.concatenate(v, axis=0) for m, v in results.items()}

@@ -41,6 +41,7 @@ from fsmc.tune_result import TuneResult
 
 TUNABLE = ("C", "D", "Q", "g", "g_v", "rho", "alpha", "Gamma", "K_f")
 SPREAD_FIELDS = ("mass", "viscous", "coulomb", "gravity_load")
+GRADIENTS = ("pathwise", "spsa")
 
 
 # ---------------------------------------------------------------- parameterisation
@@ -77,6 +78,12 @@ def perturb_plant(plant: Plant, key: jax.Array, spread: float) -> Plant:
         f: getattr(plant, f) * jax.random.uniform(k, (3,), plant.mass.dtype, 1 - spread, 1 + spread)
         for f, k in zip(SPREAD_FIELDS, keys)
     })
+
+
+def holdout_keys(key: jax.Array, n: int) -> jax.Array:
+    """The ``n`` held-out disturbance keys of a study seeded by ``key`` (disjoint from its
+    training stream); `tune` and `random_search` with the same key report on these."""
+    return jax.random.split(jax.random.split(key, 3)[1], n)
 
 
 def member_keys(stream: jax.Array, index: int | jax.Array, size: int) -> jax.Array:
@@ -142,30 +149,45 @@ class Study:
         """Risk loss of a batch of vectors (B, P, 3) under shared keys -> (B,)."""
         return jax.jit(jax.vmap(self.loss, in_axes=(0, None)))
 
-    def metrics_fn(self, metrics):
+    @functools.cached_property
+    def report_fn(self):
+        """Every metric and the objective of one vector under each key (one compile)."""
         def per(x, key):
             kd, kp = jax.random.split(key)
             plant = perturb_plant(self.plant, kp, self.plant_spread)
             gains = apply_params(self.gains0, self.params, x)
             out = rollout_metrics(plant, gains, self.scenario, kd, self.environment,
                                   self.controller, segment=self.scenario.n_steps)
-            return {m: out[m] for m in metrics}
+            return out
 
-        return jax.jit(jax.vmap(per, in_axes=(None, 0)))
+        def both(x, keys):
+            return jax.vmap(per, in_axes=(None, 0))(x, keys), self.member_losses(x, keys)
+
+        return jax.jit(both)
 
     def holdout_report(self, x, keys) -> dict:
         """Mean metrics and the risk-reduced objective on held-out keys."""
         metrics = tuple(m for m in METRICS)
-        out = self.metrics_fn(metrics)(x, keys)
-        losses = self.member_losses(x, keys)
+        out, losses = self.report_fn(x, keys)
         report = {m: float(jnp.mean(out[m])) for m in metrics}
         report["objective"] = float(risk_reduce(losses, self.risk))
         report["objective_members"] = [float(v) for v in losses]
         return report
 
 
-def _chunked(fn, xs: np.ndarray, keys, chunk: int = 64) -> np.ndarray:
-    out = [np.asarray(fn(jnp.asarray(xs[i:i + chunk]), keys)) for i in range(0, len(xs), chunk)]
+def snapshot_steps(steps: int) -> list[int]:
+    """Steps after which a candidate is considered for selection: 1/4, 1/2, 3/4 and all."""
+    return sorted({round(steps * f) for f in (0.25, 0.5, 0.75, 1.0)} - {0})
+
+
+def _chunked(fn, xs: np.ndarray, keys, chunk: int = 16) -> np.ndarray:
+    """``fn`` over ``xs`` in chunks of one fixed size (the last padded), so that screening,
+    selection and random search share one compiled batch."""
+    out = []
+    for i in range(0, len(xs), chunk):
+        part = xs[i:i + chunk]
+        pad = np.concatenate([part, np.repeat(part[-1:], chunk - len(part), axis=0)])
+        out.append(np.asarray(fn(jnp.asarray(pad), keys))[:len(part)])
     return np.concatenate(out)
 
 
@@ -209,7 +231,8 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
          optimizer: optax.GradientTransformation | None = None, key: jax.Array | None = None,
          holdout: int = 16, checkpoint_dir: str | None = None, progress: bool = True,
          screen: int = 64, candidates: int = 4, learning_rate: float = 0.05,
-         checkpoint_every: int = 5, environment: Environment | None = None) -> TuneResult:
+         checkpoint_every: int = 5, environment: Environment | None = None,
+         gradient: str = "pathwise", spsa_scale: float = 0.1, spsa_directions: int = 2) -> TuneResult:
     """Tune ``params`` of ``gains0`` for a robust objective; returns a `TuneResult`.
 
     ``objective``: a metric name (``rms_error``, ``max_error``, ``rms_force``/``effort``,
@@ -233,6 +256,12 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
             raise ValueError(f"{name} must be an int >= 1, got {v!r}")
     if candidates > screen + 1:
         raise ValueError(f"candidates={candidates} exceeds screen + 1 = {screen + 1}")
+    if gradient not in GRADIENTS:
+        raise ValueError(f"gradient must be one of {GRADIENTS}, got {gradient!r}")
+    if not (isinstance(spsa_scale, (int, float)) and 0 < spsa_scale <= 1):
+        raise ValueError(f"spsa_scale must be in (0, 1], got {spsa_scale!r}")
+    if not isinstance(spsa_directions, int) or isinstance(spsa_directions, bool) or spsa_directions < 1:
+        raise ValueError(f"spsa_directions must be an int >= 1, got {spsa_directions!r}")
     if not (isinstance(learning_rate, (int, float)) and learning_rate > 0):
         raise ValueError(f"learning_rate must be positive, got {learning_rate!r}")
     obj = make_objective(objective, weights)
@@ -278,10 +307,21 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
         raise ValueError(f"checkpoint in {checkpoint_dir} is at step {state['step']}, beyond steps={steps}")
 
     # Stage 2: parallel gradient refinement.
+    perturb_stream = jax.random.fold_in(train_stream, 2**30)
+
     @jax.jit
     def train_step(x, opt_state, step):
         keys = member_keys(train_stream, step, ensemble)
-        loss, grad = jax.vmap(jax.value_and_grad(study.loss), in_axes=(0, None))(x, keys)
+        if gradient == "pathwise":
+            loss, grad = jax.vmap(jax.value_and_grad(study.loss), in_axes=(0, None))(x, keys)
+        else:  # SPSA: antithetic Rademacher perturbations, common disturbance keys for +-
+            delta = jax.random.rademacher(jax.random.fold_in(perturb_stream, step),
+                                          (spsa_directions,) + x.shape, x.dtype)
+            pair = jax.vmap(jax.vmap(study.loss, in_axes=(0, None)), in_axes=(0, None))
+            lp, lm = pair(x[None] + spsa_scale * delta, keys), pair(x[None] - spsa_scale * delta, keys)
+            diff = jnp.where(jnp.isfinite(lp - lm), lp - lm, 0.0)
+            grad = jnp.mean((diff / (2 * spsa_scale))[:, :, None, None] * delta, axis=0)
+            loss = jnp.mean(0.5 * (lp + lm), axis=0)
         grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
         updates, opt_state = jax.vmap(optimizer.update)(grad, opt_state, x)
         return optax.apply_updates(x, updates), opt_state, loss
@@ -303,16 +343,25 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
                            x_history=np.asarray(xhist)))
     bar.close()
     n_done = steps
-    simulations = int(state["simulations"]) + 3 * n_done * candidates * ensemble
+    per_step = 3 if gradient == "pathwise" else 2 * spsa_directions
+    simulations = int(state["simulations"]) + per_step * n_done * candidates * ensemble
 
-    # Selection among refined candidates and the best screened point, on fixed keys.
-    finals = np.concatenate([np.asarray(x), np.asarray(state["start"][:1])])
-    sel_scores = np.asarray(study.batch_loss(jnp.asarray(finals), member_keys(train_stream, -2, ensemble)))
+    # Selection: each candidate's start and its snapshots at 1/4, 1/2, 3/4 and all of the
+    # steps, scored on one fixed ensemble (training-stream keys; the held-out keys stay
+    # unseen). The gradient is biased near the optimum (the straight-through quantiser cannot
+    # see how high gains dither the sensor), so the best point of a run need not be its last.
+    snaps = snapshot_steps(steps)
+    xh = np.asarray(xhist) if xhist else np.zeros((0,) + np.shape(state["start"]))
+    finals = np.concatenate([np.asarray(state["start"])] + [xh[s - 1] for s in snaps if s > 0])
+    sel_scores = _chunked(study.batch_loss, finals, member_keys(train_stream, -2, ensemble))
     simulations += len(finals) * ensemble
-    best = int(np.nanargmin(np.where(np.isfinite(sel_scores), sel_scores, np.inf)))
+    best = int(np.argmin(np.where(np.isfinite(sel_scores), sel_scores, np.inf)))
     x_best = jnp.asarray(finals[best])
+    snap_of = [0] + [s for s in snaps if s > 0]
+    selected = ("screened" if best < candidates else "refined", best % candidates,
+                snap_of[best // candidates])
 
-    hold_keys = jax.random.split(holdout_key, holdout)
+    hold_keys = holdout_keys(key, holdout)
     x0 = gains_vector(gains0, params)
     return TuneResult(
         gains=apply_params(gains0, params, x_best),
@@ -325,7 +374,7 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
         holdout_after=study.holdout_report(x_best, hold_keys),
         simulations=simulations,
         params=params,
-        selected=("refined", best) if best < candidates else ("screened", 0),
+        selected=selected,
         screen_scores=np.asarray(state["screen_scores"]),
     )
 
@@ -339,8 +388,9 @@ def random_search(plant: Plant, gains0: Gains, scenario: Scenario, *,
                   key: jax.Array | None = None, holdout: int = 16,
                   environment: Environment | None = None) -> TuneResult:
     """The baseline: ``simulations // ensemble`` gain sets drawn log-uniformly over
-    0.1x-10x of ``gains0`` (independently per field and coordinate), each scored on one
-    training ensemble; the best is evaluated on the same held-out keys as `tune` with ``key``.
+    0.1x-10x of ``gains0`` (one value per field, shared by the coordinates, as in `tune`'s
+    screening: the same search box), each scored on one training ensemble; the best is
+    evaluated on the same held-out keys as `tune` with ``key``.
     """
     params = _check_common(plant, gains0, scenario, controller, environment, params, ensemble,
                            plant_spread, holdout, 0)
@@ -354,11 +404,10 @@ def random_search(plant: Plant, gains0: Gains, scenario: Scenario, *,
     n = max(1, simulations // ensemble)
     rng = np.random.default_rng(np.asarray(jax.random.key_data(jax.random.fold_in(train_stream, 7))).ravel())
     x0 = np.asarray(gains_vector(gains0, params))
-    scale = np.array([1.0 if p == "alpha" else math.log(10.0) for p in params])[:, None]
-    pts = x0[None] + rng.uniform(-1.0, 1.0, size=(n,) + x0.shape) * scale[None]
+    pts = box_points(gains0, params, rng.uniform(size=(n, len(params))))
     scores = _chunked(study.batch_loss, pts, member_keys(train_stream, -1, ensemble))
     best = int(np.argmin(np.where(np.isfinite(scores), scores, np.inf)))
-    hold_keys = jax.random.split(holdout_key, holdout)
+    hold_keys = holdout_keys(key, holdout)
     x_best = jnp.asarray(pts[best])
     return TuneResult(
         gains=apply_params(gains0, params, x_best), history=np.sort(scores)[:1],

@@ -1,0 +1,275 @@
+"""Role maps Phi(q) (SPEC sec. 3; paper sec. 3, eqs. 15, 20-26) against closed forms and an
+independent plain closed loop.
+
+- A map whose Jacobian is rank-deficient gives no unique control (rank(Q_Phi J) = n fails)
+  and is rejected with a `ValueError` that states the rank.
+- A full-rank linear map other than eq. 26, and a nonlinear map (Jacobian by `jax.jacfwd`,
+  the ``Jdot qd`` term by nested `jax.jvp`), each drive the closed loop exactly as a plain
+  NumPy loop written here from the specification, with the map's Jacobian and curvature
+  written out by hand, including contact with the interaction terms of eq. 13.
+"""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fsmc
+
+DT = 1e-4
+N_STEPS = 1500
+EQ26 = np.array([[1.0, 1.0, 1.0], [1.0, -1.0, 0.0], [1.0, 0.0, -1.0]])
+
+# A full-rank linear map other than eq. 26 (det = 1): mean height, the tilt eps12 and the
+# height of leg 3 against the mean of legs 1 and 2.
+OTHER = np.array([[1 / 3, 1 / 3, 1 / 3], [1.0, -1.0, 0.0], [0.5, 0.5, -1.0]])
+
+# A nonlinear map: eq. 26 plus quadratic terms, with L = 10 um so that at the micrometre
+# strokes used here the Jacobian moves by some 20-40 % from its value at q = 0.
+L = 1e-5
+
+
+def phi_nl(q):
+    """Phi(q): [q1 + q2 + q3 + q3^2/L,  q1 - q2 + q1 q2/L,  q1 - q3 + q1^2/(2L)]."""
+    return jnp.stack([q[0] + q[1] + q[2] + q[2] ** 2 / L,
+                      q[0] - q[1] + q[0] * q[1] / L,
+                      q[0] - q[2] + q[0] ** 2 / (2 * L)])
+
+
+def phi_nl_np(q):
+    return np.array([q[0] + q[1] + q[2] + q[2] ** 2 / L,
+                     q[0] - q[1] + q[0] * q[1] / L,
+                     q[0] - q[2] + q[0] ** 2 / (2 * L)])
+
+
+def jac_nl(q):
+    """dPhi/dq of `phi_nl`, by hand."""
+    return np.array([[1.0, 1.0, 1.0 + 2 * q[2] / L],
+                     [1.0 + q[1] / L, -1.0 + q[0] / L, 0.0],
+                     [1.0 + q[0] / L, 0.0, -1.0]])
+
+
+def curv_nl(q, qd):
+    """Jdot(q, qd) qd = qd^T Hess(Phi_i) qd per row, by hand (constant Hessians)."""
+    return np.array([2 * qd[2] ** 2 / L, 2 * qd[0] * qd[1] / L, qd[0] ** 2 / L])
+
+
+# --- rank (paper sec. 3: rank(Q_Phi J) = n) ----------------------------------------------
+
+
+def test_three_rotations_are_rejected_naming_rank_2():
+    """eps12, eps13, eps23 together: eps23 = eps13 - eps12, so they span a plane only and
+    leave the translation uncontrolled."""
+    rotations = [[1, -1, 0], [1, 0, -1], [0, 1, -1]]
+    assert np.linalg.matrix_rank(np.array(rotations, dtype=float)) == 2
+    with pytest.raises(ValueError, match=r"rank 2\b") as info:
+        fsmc.FunctionMap.linear(rotations)
+    assert "rank 3" in str(info.value)  # it also says what is needed
+
+
+@pytest.mark.parametrize("matrix, rank", [
+    ([[1, 1, 1], [2, 2, 2], [-1, -1, -1]], 1),  # three multiples of the translation
+    ([[1, 1, 1], [1, -1, 0], [2, 0, 1]], 2),  # row 3 = row 1 + row 2
+    ([[0, 0, 0], [0, 0, 0], [0, 0, 0]], 0),
+])
+def test_rank_deficient_linear_maps_state_their_rank(matrix, rank):
+    with pytest.raises(ValueError, match=rf"rank {rank}\b"):
+        fsmc.FunctionMap.linear(matrix)
+
+
+def test_nonsquare_or_nonfinite_maps_are_rejected():
+    with pytest.raises(ValueError, match=r"shape"):
+        fsmc.FunctionMap.linear([[1, 1, 1], [1, -1, 0]])
+    with pytest.raises(ValueError, match=r"finite"):
+        fsmc.FunctionMap.linear([[1, 1, 1], [1, -1, 0], [1, 0, math.nan]])
+
+
+def test_nonlinear_map_singular_at_q0_is_rejected_before_simulating():
+    """Phi = [sum q, (q1 - q2)^3, (q1 - q3)^3] has rank 1 at q0 = 0 (cubes have zero slope)."""
+    fm = fsmc.FunctionMap.nonlinear(
+        lambda q: jnp.stack([q[0] + q[1] + q[2], (q[0] - q[1]) ** 3, (q[0] - q[2]) ** 3]))
+    z = np.zeros((10, 3))
+    sc = fsmc.Scenario.from_arrays(DT, z, z, z, z)
+    with pytest.raises(ValueError, match=r"rank 1\b"):
+        fsmc.simulate(fsmc.paper_plant(), fsmc.paper_gains(), sc,
+                      controller=fsmc.Controller(function_map=fm))
+    # away from the singular point the same map is accepted
+    fm.check_rank_at(jnp.array([1e-6, -1e-6, 2e-6]))
+
+
+# --- the map's pieces against closed forms -----------------------------------------------
+
+
+def test_linear_map_pieces_match_numpy():
+    fm = fsmc.FunctionMap.linear(OTHER)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q, qd, qdd, u = (rng.normal(size=3) * 1e-6 for _ in range(4))
+        j = jnp.asarray
+        np.testing.assert_allclose(fm.phi(j(q)), OTHER @ q, rtol=1e-14, atol=0)
+        np.testing.assert_allclose(fm.jacobian(j(q)), OTHER, rtol=0, atol=0)
+        np.testing.assert_allclose(fm.velocity(j(q), j(qd)), OTHER @ qd, rtol=1e-14, atol=0)
+        np.testing.assert_allclose(fm.acceleration(j(q), j(qd), j(qdd)), OTHER @ qdd, rtol=1e-14)
+        np.testing.assert_array_equal(fm.curvature(j(q), j(qd)), 0.0)
+        np.testing.assert_allclose(fm.to_robot(j(q), j(u)), np.linalg.solve(OTHER, u),
+                                   rtol=1e-12, atol=1e-24)
+
+
+def test_nonlinear_map_jacobian_and_curvature_match_hand_derivatives():
+    fm = fsmc.FunctionMap.nonlinear(phi_nl)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        q = rng.uniform(-3e-6, 3e-6, 3)
+        qd = rng.uniform(-1e-4, 1e-4, 3)
+        qdd = rng.uniform(-1e-2, 1e-2, 3)
+        u = rng.normal(size=3)
+        jq = jnp.asarray(q)
+        np.testing.assert_allclose(fm.phi(jq), phi_nl_np(q), rtol=1e-14)
+        np.testing.assert_allclose(fm.jacobian(jq), jac_nl(q), rtol=1e-14, atol=1e-15)
+        np.testing.assert_allclose(fm.velocity(jq, jnp.asarray(qd)), jac_nl(q) @ qd, rtol=1e-12)
+        np.testing.assert_allclose(fm.curvature(jq, jnp.asarray(qd)), curv_nl(q, qd), rtol=1e-12)
+        np.testing.assert_allclose(fm.acceleration(jq, jnp.asarray(qd), jnp.asarray(qdd)),
+                                   jac_nl(q) @ qdd + curv_nl(q, qd), rtol=1e-12)
+        np.testing.assert_allclose(fm.to_robot(jq, jnp.asarray(u)), np.linalg.solve(jac_nl(q), u),
+                                   rtol=1e-10)
+
+
+def test_nonlinear_acceleration_is_the_second_time_derivative_of_phi():
+    """d^2/dt^2 Phi(q + qd t + qdd t^2/2) at t = 0 by a central difference of the NumPy map:
+    J qdd + Jdot qd, the curvature term included (without it the difference is ~1e-3)."""
+    fm = fsmc.FunctionMap.nonlinear(phi_nl)
+    q, qd, qdd = np.array([1e-6, -2e-6, 1.5e-6]), np.array([3e-3, 2e-3, -4e-3]), np.array([1.0, -2.0, 0.5])
+    path = lambda t: phi_nl_np(q + qd * t + 0.5 * qdd * t * t)
+    h = 1e-6  # phi(path(t)) is quartic in t: the difference's error is ~ (6 qdd^2/L) h^2/12
+    fd = (path(h) - 2 * path(0.0) + path(-h)) / (h * h)
+    got = np.asarray(fm.acceleration(jnp.asarray(q), jnp.asarray(qd), jnp.asarray(qdd)))
+    np.testing.assert_allclose(got, fd, rtol=1e-6)
+    assert np.max(np.abs(curv_nl(q, qd))) > 1e-3 * np.max(np.abs(got))  # the term matters
+
+
+# --- closed loop through a general map against a plain NumPy loop --------------------------
+
+
+def contact_np(pos, k, c, q, qd):
+    """Section 6: max(0, k p + c qd) where p = q - pos > 0, else 0, per leg."""
+    out = np.zeros(3)
+    for i in range(3):
+        p = q[i] - pos[i]
+        if p > 0:
+            out[i] = max(0.0, k[i] * p + c[i] * qd[i])
+    return out
+
+
+def plain_loop(par, gains, sig, env, phi, jac, curv, *, estimator, threshold):
+    """The closed loop of SPEC sections 1, 3, 4 and 6 through the map (phi, jac, curv):
+    ideal position and force sensors, linear reaching, hard saturation. Rows as `Trajectory`.
+    """
+    C, Q, D, g = gains["C"], gains["Q"], gains["D"], gains["g"]
+    Gamma, K_f = gains["Gamma"], gains["K_f"]
+    mn, lim = par["mass_nominal"], par["force_limit"]
+    pos, k_env, c_env = env
+    n = sig["q_ref"].shape[0]
+    out = {f: np.zeros((n, 3)) for f in ("q", "force", "sigma", "d_hat", "phi", "f_env")}
+    q, qd = sig["q_ref"][0].copy(), sig["qd_ref"][0].copy()
+    a = np.exp(-g * DT)
+    z = g * (jac(q) @ qd) if estimator == "dob_function" else g * mn * qd
+    theta = np.zeros(3)
+
+    def accel(x, v, force, f_dis):
+        fr = par["viscous"] * v + par["coulomb"] * np.tanh(v / par["v_s"])
+        return (force - fr - par["gravity_load"] - f_dis - contact_np(pos, k_env, c_env, x, v)) / par["mass"]
+
+    for step in range(n):
+        r, rd, rdd = sig["q_ref"][step], sig["qd_ref"][step], sig["qdd_ref"][step]
+        jq = jac(q)
+        phid = jq @ qd
+        if estimator == "dob_function":
+            d_phi = z - g * phid
+            d_f = mn * np.linalg.solve(jq, d_phi)
+        else:
+            d_f = z - g * mn * qd
+            d_phi = jq @ (d_f / mn)
+        f_meas = contact_np(pos, k_env, c_env, q, qd)
+        touching = f_meas.sum() > threshold
+        f_phi = jq @ f_meas if touching else np.zeros(3)
+        theta = theta + DT * K_f * (sig["f_ref"][step] - f_phi) if touching else np.zeros(3)
+        e = phi(q) - phi(r)
+        ed = phid - jac(r) @ rd
+        sigma = C * e + Q * ed - theta + Gamma * f_phi
+        phidd_ref = jac(r) @ rdd + curv(r, rd)
+        u = phidd_ref - (C * ed + D * sigma) / Q + d_phi
+        cq = curv(q, qd)
+        force = np.clip(mn * np.linalg.solve(jq, u - cq), -lim, lim)
+        if estimator == "dob_function":
+            z = a * z + (1 - a) * (jq @ (force / mn) + cq + g * phid)
+        else:
+            z = a * z + (1 - a) * (force + g * mn * qd)
+        for name, v in (("q", q), ("force", force), ("sigma", sigma), ("d_hat", d_f),
+                        ("phi", phi(q)), ("f_env", f_meas)):
+            out[name][step] = v
+        f_dis = sig["f_dis"][step]
+        k1x, k1v = qd, accel(q, qd, force, f_dis)
+        k2x, k2v = qd + 0.5 * DT * k1v, accel(q + 0.5 * DT * k1x, qd + 0.5 * DT * k1v, force, f_dis)
+        k3x, k3v = qd + 0.5 * DT * k2v, accel(q + 0.5 * DT * k2x, qd + 0.5 * DT * k2v, force, f_dis)
+        k4x, k4v = qd + DT * k3v, accel(q + DT * k3x, qd + DT * k3v, force, f_dis)
+        q = q + DT / 6 * (k1x + 2 * k2x + 2 * k3x + k4x)
+        qd = qd + DT / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+    return out
+
+
+def signals():
+    """Legs ramp at different speeds onto a tilted surface (so every coordinate moves and
+    the rotations carry force), with a held disturbance and a z force reference of 6 N."""
+    t = np.arange(N_STEPS) * DT
+    speed = np.array([1.0e-4, 1.3e-4, 0.8e-4])
+    target = np.array([4e-6, 4.5e-6, 3.5e-6])
+    q_ref = np.minimum(speed[None, :] * t[:, None], target[None, :])
+    qd_ref = np.where(speed[None, :] * t[:, None] < target[None, :], speed[None, :], 0.0)
+    rng = np.random.default_rng(4)
+    f_dis = np.repeat(rng.normal(0.0, 0.5, (N_STEPS // 10, 3)), 10, axis=0)
+    f_ref = np.zeros((N_STEPS, 3))
+    f_ref[:, 0] = 6.0
+    return dict(q_ref=q_ref, qd_ref=qd_ref, qdd_ref=np.zeros_like(q_ref), f_dis=f_dis, f_ref=f_ref)
+
+
+MAPS = {
+    "other-linear": (fsmc.FunctionMap.linear(OTHER), lambda q: OTHER @ q, lambda q: OTHER,
+                     lambda q, qd: np.zeros(3)),
+    "nonlinear": (fsmc.FunctionMap.nonlinear(phi_nl), phi_nl_np, jac_nl, curv_nl),
+}
+
+
+@pytest.mark.parametrize("estimator", ["dob_function", "dob_robot"])
+@pytest.mark.parametrize("map_name", list(MAPS))
+def test_closed_loop_through_a_general_map_matches_plain_loop(map_name, estimator):
+    fm, phi, jac, curv = MAPS[map_name]
+    plant = fsmc.paper_plant()
+    gains = fsmc.paper_gains(C=[30.0, 40.0, 25.0], D=[50.0, 60.0, 45.0], g=[500.0, 300.0, 700.0],
+                             Gamma=[2e-6, 5e-6, 3e-6], K_f=[1e-4, 2e-4, 1.5e-4])
+    env = (np.array([2.0e-6, 2.5e-6, 1.5e-6]), np.array([1e6, 2e6, 5e5]), np.array([1e3, 2e3, 5e2]))
+    threshold = 0.05
+    sig = signals()
+    ctrl = fsmc.Controller(estimator=estimator, ideal_sensor=True, saturation="hard",
+                           function_map=fm, contact_threshold=threshold)
+    sc = fsmc.Scenario.from_arrays(DT, sig["q_ref"], sig["qd_ref"], sig["qdd_ref"], sig["f_dis"],
+                                   f_ref=sig["f_ref"])
+    tr = fsmc.simulate(plant, gains, sc, controller=ctrl,
+                       environment=fsmc.Environment.create(*env))
+    par = {k: np.asarray(getattr(plant, k)) for k in
+           ("mass", "mass_nominal", "viscous", "coulomb", "gravity_load", "force_limit")}
+    par["v_s"] = float(plant.v_s)
+    gn = {k: np.asarray(getattr(gains, k)) for k in ("C", "Q", "D", "g", "Gamma", "K_f")}
+    want = plain_loop(par, gn, sig, env, phi, jac, curv, estimator=estimator, threshold=threshold)
+    assert not bool(tr.diverged)
+    # the run exercises what it is meant to: contact on every leg, theta and Gamma acting
+    assert np.all(want["f_env"][-1] > 0.5)
+    assert np.all(np.abs(gn["Gamma"] * (jac(want["q"][-1]) @ want["f_env"][-1])) > 1e-6)
+    if map_name == "nonlinear":
+        assert np.max(np.abs(jac(want["q"][-1]) - jac(np.zeros(3)))) > 0.2
+    for field in want:
+        got = np.asarray(getattr(tr, field))
+        scale = np.maximum(np.max(np.abs(want[field]), axis=0), 1e-300)
+        err = np.max(np.abs(got - want[field]) / scale)
+        # same formulas in another order: differences stay at round-off (~1e-13 measured)
+        assert err < 1e-9, f"{field}: relative difference {err:.2e}"

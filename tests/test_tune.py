@@ -1,0 +1,265 @@
+"""The metrics-only rollout, sweeps, risk measures, the tuner's gradients and checkpoints.
+
+References: `fsmc.metrics` on `simulate`'s full trajectory (for `evaluate` and `sweep`),
+CVaR written out by hand on known numbers, central finite differences in float64 (for the
+gradient of the robust objective), and an uninterrupted run (for resume).
+"""
+
+import importlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fsmc
+from fsmc import checkpoint, objectives
+
+tune_mod = importlib.import_module("fsmc.tune")  # the module; fsmc.tune is the function
+
+PLANT = fsmc.paper_plant()
+GAINS = fsmc.paper_gains()
+SHORT = fsmc.paper_scenario(horizon=0.05)  # 500 samples
+METRIC_FNS = {"rms_error": fsmc.metrics.rms_error, "max_error": fsmc.metrics.max_error,
+              "rms_force": fsmc.metrics.rms_force, "chattering": fsmc.metrics.chattering}
+
+
+@pytest.mark.parametrize("estimator", ["dob_function", "previous"])
+@pytest.mark.parametrize("segment", [None, 7, 500])
+def test_evaluate_equals_metrics_of_simulate(estimator, segment):
+    ctrl = fsmc.Controller(estimator=estimator)
+    key = jax.random.key(3)
+    traj = fsmc.simulate(PLANT, GAINS, SHORT, controller=ctrl, key=key)
+    m = fsmc.evaluate(PLANT, GAINS, SHORT, controller=ctrl, key=key, metrics=tuple(METRIC_FNS),
+                      segment=segment)
+    for name, fn in METRIC_FNS.items():
+        np.testing.assert_allclose(m[name], fn(traj), rtol=1e-10, err_msg=name)
+    assert not bool(m["diverged"])
+
+
+def test_evaluate_force_error_equals_metrics_of_simulate():
+    env = fsmc.Environment.create(position=-1e-6, stiffness=1e5, damping=0.0)
+    n = SHORT.n_steps
+    sc = SHORT.replace(f_ref=jnp.tile(jnp.array([0.5, 0.0, 0.0]), (n, 1)))
+    key = jax.random.key(1)
+    traj = fsmc.simulate(PLANT, GAINS, sc, key=key, environment=env)
+    assert float(jnp.max(traj.f_env)) > 0  # the run does touch the surface
+    m = fsmc.evaluate(PLANT, GAINS, sc, key=key, environment=env, metrics=("force_error",))
+    np.testing.assert_allclose(m["force_error"], fsmc.metrics.force_error(traj, sc.f_ref), rtol=1e-10)
+
+
+def test_evaluate_is_differentiable_like_simulate():
+    plant = PLANT.replace(quantum=jnp.asarray(0.0))
+    sc = fsmc.paper_scenario(horizon=0.02)
+    f_eval = lambda g: fsmc.evaluate(plant, g, sc, key=jax.random.key(0), segment=13)["rms_error"]
+    f_sim = lambda g: fsmc.metrics.rms_error(fsmc.simulate(plant, g, sc, key=jax.random.key(0)))
+    ge, gs = jax.grad(f_eval)(GAINS), jax.grad(f_sim)(GAINS)
+    for f in ("C", "D", "g", "g_v"):
+        np.testing.assert_allclose(getattr(ge, f), getattr(gs, f), rtol=1e-8, atol=1e-30, err_msg=f)
+
+
+def test_sweep_equals_separate_simulate_calls():
+    gb = fsmc.batch_gains(C=[10.0, 30.0, 90.0], D=[20.0, 50.0, 200.0])
+    keys = jax.random.split(jax.random.key(7), 2)
+    ctrl = fsmc.Controller(estimator="dob_robot")
+    out = fsmc.sweep(PLANT, gb, SHORT, controller=ctrl, keys=keys,
+                     metrics=("rms_error", "rms_force"), chunk_size=2, progress=False)
+    assert out["rms_error"].shape == (3, 2) and out["rms_force"].shape == (3, 2)
+    for i, (c, d) in enumerate([(10.0, 20.0), (30.0, 50.0), (90.0, 200.0)]):
+        g = GAINS.replace(C=jnp.full(3, c), D=jnp.full(3, d))
+        for j in range(2):
+            traj = fsmc.simulate(PLANT, g, SHORT, controller=ctrl, key=keys[j])
+            np.testing.assert_allclose(out["rms_error"][i, j], fsmc.metrics.rms_error(traj), rtol=1e-10)
+            np.testing.assert_allclose(out["rms_force"][i, j], fsmc.metrics.rms_force(traj), rtol=1e-10)
+    assert not out["diverged"].any()
+
+
+def test_sweep_rejects_bad_input_by_name():
+    keys = jax.random.split(jax.random.key(0), 2)
+    with pytest.raises(ValueError, match="unknown metric 'rms'"):
+        fsmc.sweep(PLANT, fsmc.batch_gains(C=[1.0]), SHORT, keys=keys, metrics=("rms",))
+    with pytest.raises(ValueError, match="C"):
+        fsmc.sweep(PLANT, fsmc.batch_gains(C=[1.0, -2.0]), SHORT, keys=keys)
+    with pytest.raises(ValueError, match="keys"):
+        fsmc.sweep(PLANT, fsmc.batch_gains(C=[1.0]), SHORT, keys=jax.random.key(0))
+    with pytest.raises(ValueError, match="chunk_size"):
+        fsmc.sweep(PLANT, fsmc.batch_gains(C=[1.0]), SHORT, keys=keys, chunk_size=0)
+    with pytest.raises(ValueError, match="equal lengths"):
+        fsmc.batch_gains(C=[1.0, 2.0], D=[1.0])
+
+
+# ---------------------------------------------------------------- risk measures
+
+def test_cvar_on_known_numbers():
+    x = jnp.array([3.0, 10.0, 1.0, 7.0, 5.0, 2.0, 9.0, 4.0, 8.0, 6.0])
+    # worst 20 % of ten numbers: {9, 10}; worst 25 %: ceil(2.5) = 3 -> {8, 9, 10}
+    assert float(objectives.cvar(x, 0.8)) == pytest.approx(9.5)
+    assert float(objectives.cvar(x, 0.75)) == pytest.approx(9.0)
+    assert float(objectives.cvar(x, 0.5)) == pytest.approx(8.0)  # {6..10}
+    assert float(objectives.cvar(x, 0.99)) == pytest.approx(10.0)  # at least one member
+    assert float(objectives.risk_reduce(x, objectives.parse_risk("mean"))) == pytest.approx(5.5)
+    assert float(objectives.risk_reduce(x, objectives.parse_risk("max"))) == pytest.approx(10.0)
+    assert float(objectives.risk_reduce(x, objectives.parse_risk("cvar:0.5"))) == pytest.approx(8.0)
+
+
+@pytest.mark.parametrize("bad", ["cvar:1.0", "cvar:0", "cvar:x", "median", "", None])
+def test_bad_risk_is_rejected_by_name(bad):
+    with pytest.raises(ValueError, match="risk"):
+        objectives.parse_risk(bad)
+
+
+def test_gradient_of_cvar_objective_matches_central_differences():
+    """d/dx log CVaR_0.5 over an ensemble of four plants and disturbances, autodiff against
+    central differences in float64 (no quantiser, so the rollout is smooth)."""
+    plant = PLANT.replace(quantum=jnp.asarray(0.0))
+    sc = fsmc.paper_scenario(horizon=0.03)
+    params = ("C", "D", "g", "g_v")
+    study = tune_mod.Study(plant, GAINS, sc, fsmc.Controller(), None, params,
+                           objectives.make_objective("rms_error"), objectives.parse_risk("cvar:0.5"),
+                           4, 0.2)
+    keys = jax.random.split(jax.random.key(11), 4)
+    x0 = tune_mod.gains_vector(GAINS, params) + 0.1 * jnp.arange(12.0).reshape(4, 3) / 12
+    members = study.member_losses(x0, keys)
+    gaps = jnp.diff(jnp.sort(members))
+    assert float(jnp.min(gaps)) > 1e-3 * float(jnp.mean(members))  # no ties: CVaR is smooth here
+    grad = jax.jit(jax.grad(study.loss))(x0, keys)
+    loss = jax.jit(study.loss)
+    h = 1e-5
+    for i in range(4):
+        for j in range(3):
+            e = jnp.zeros_like(x0).at[i, j].set(h)
+            fd = (loss(x0 + e, keys) - loss(x0 - e, keys)) / (2 * h)
+            np.testing.assert_allclose(grad[i, j], fd, rtol=2e-4, atol=1e-7, err_msg=f"{params[i]}[{j}]")
+
+
+def test_holdout_keys_are_disjoint_from_the_training_stream():
+    key = jax.random.key(0)
+    hold = {tuple(np.asarray(jax.random.key_data(k))) for k in tune_mod.holdout_keys(key, 16)}
+    stream = jax.random.split(key, 3)[0]
+    train = {tuple(np.asarray(jax.random.key_data(k)))
+             for i in range(-2, 200) for k in tune_mod.member_keys(stream, i, 8)}
+    assert len(hold) == 16 and len(train) == 202 * 8
+    assert not hold & train
+
+
+# ---------------------------------------------------------------- tuning runs
+
+TINY = dict(steps=6, screen=4, candidates=2, ensemble=2, holdout=2, checkpoint_every=2,
+            progress=False, key=jax.random.key(4), plant_spread=0.1)
+TINY_SC = fsmc.paper_scenario(horizon=0.02)
+
+
+def _same(a, b):
+    for f in ("C", "D", "g", "g_v"):
+        np.testing.assert_array_equal(getattr(a.gains, f), getattr(b.gains, f), err_msg=f)
+    np.testing.assert_array_equal(a.history_candidates, b.history_candidates)
+    assert a.simulations == b.simulations and a.selected == b.selected
+
+
+@pytest.fixture(scope="module")
+def full_runs():
+    """Uninterrupted tiny runs, the references for resume and for the simulation count."""
+    return {g: fsmc.tune(PLANT, GAINS, TINY_SC, gradient=g, **TINY) for g in ("pathwise", "spsa")}
+
+
+def test_resume_after_interruption_equals_uninterrupted(full_runs, tmp_path, monkeypatch):
+    full = full_runs["spsa"]
+    assert full.history_candidates.shape == (6, 2)
+
+    # Interrupt right after the second save (screening, then step 2): the run dies at step 3.
+    real_save, saves = checkpoint.Checkpointer.save, []
+
+    def save_then_die(self, state):
+        real_save(self, state)
+        saves.append(int(state["step"]))
+        if len(saves) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoint.Checkpointer, "save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        fsmc.tune(PLANT, GAINS, TINY_SC, gradient="spsa", checkpoint_dir=tmp_path, **TINY)
+    monkeypatch.setattr(checkpoint.Checkpointer, "save", real_save)
+    assert saves == [0, 2]
+    resumed = fsmc.tune(PLANT, GAINS, TINY_SC, gradient="spsa", checkpoint_dir=tmp_path, **TINY)
+    _same(resumed, full)
+
+
+def test_more_steps_continue_a_finished_run(full_runs, tmp_path):
+    short = dict(TINY, steps=4)
+    fsmc.tune(PLANT, GAINS, TINY_SC, gradient="pathwise", checkpoint_dir=tmp_path, **short)
+    more = fsmc.tune(PLANT, GAINS, TINY_SC, gradient="pathwise", checkpoint_dir=tmp_path, **TINY)
+    _same(more, full_runs["pathwise"])
+    with pytest.raises(ValueError, match="beyond steps"):
+        fsmc.tune(PLANT, GAINS, TINY_SC, gradient="pathwise", checkpoint_dir=tmp_path, **short)
+    # a corrupt or foreign checkpoint is an error, and the file is left in place
+    with pytest.raises(ValueError, match="different study"):
+        fsmc.tune(PLANT, GAINS, TINY_SC, gradient="pathwise", checkpoint_dir=tmp_path,
+                  **dict(TINY, ensemble=3))
+    (tmp_path / checkpoint.FILE).write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="corrupt"):
+        fsmc.tune(PLANT, GAINS, TINY_SC, gradient="pathwise", checkpoint_dir=tmp_path, **TINY)
+    assert (tmp_path / checkpoint.FILE).read_bytes() == b"not a checkpoint"
+
+
+def test_simulation_count_and_selection(full_runs):
+    for gradient, per_step in (("pathwise", 3), ("spsa", 4)):  # spsa: 2 directions x (+, -)
+        r = full_runs[gradient]
+        screen = (4 + 1) * 2  # the screening points and gains0, each on the ensemble
+        select = 2 * (1 + len(tune_mod.snapshot_steps(6))) * 2
+        assert r.simulations == screen + per_step * 6 * 2 * 2 + select
+        assert r.selected[0] in ("screened", "refined")
+        assert np.all(np.isfinite(r.history))
+    rs = fsmc.random_search(PLANT, GAINS, TINY_SC, simulations=10, **{
+        k: TINY[k] for k in ("ensemble", "holdout", "key", "plant_spread")})
+    assert rs.simulations == 10
+    # the same held-out keys: both report the paper gains identically
+    assert rs.holdout_before["rms_error"] == r.holdout_before["rms_error"]
+
+
+def test_random_search_draws_one_value_per_field_in_the_box():
+    pts = tune_mod.box_points(GAINS, ("C", "g"), np.array([[0.0, 1.0], [0.5, 0.25]]))
+    np.testing.assert_allclose(np.exp(pts[0, 0]), 3.0)     # 0.1 x C
+    np.testing.assert_allclose(np.exp(pts[0, 1]), 5000.0)  # 10 x g
+    np.testing.assert_allclose(np.exp(pts[1, 0]), 30.0)
+    np.testing.assert_allclose(np.exp(pts[1, 1]), 500.0 / np.sqrt(10.0))
+
+
+def test_tunes_interaction_gains_for_force_tracking():
+    env = fsmc.Environment.create(position=-0.5e-6, stiffness=1e5, damping=0.0)
+    n = TINY_SC.n_steps
+    sc = TINY_SC.replace(f_ref=jnp.tile(jnp.array([0.3, 0.0, 0.0]), (n, 1)))
+    g0 = GAINS.replace(Gamma=jnp.full(3, 1e-7), K_f=jnp.full(3, 1e-4))
+    r = fsmc.tune(PLANT, g0, sc, params=("C", "Gamma", "K_f"), objective="force_error",
+                  environment=env, gradient="pathwise", **dict(TINY, steps=2))
+    assert np.all(np.isfinite(r.history))
+    assert set(r.gains_history) == {"C", "Gamma", "K_f"}
+    with pytest.raises(ValueError, match="Gamma"):  # zero cannot be tuned in log space
+        fsmc.tune(PLANT, GAINS, sc, params=("Gamma",), environment=env, **TINY)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(params=("C", "X")), "'X' is not a tunable gain"),
+    (dict(params=()), "params"),
+    (dict(params=("C", "C")), "duplicates"),
+    (dict(objective="speed"), "unknown objective 'speed'"),
+    (dict(objective=("rms_error", "effort"), weights=(1.0,)), "weights"),
+    (dict(risk="cvar:1.5"), "risk"),
+    (dict(gradient="adjoint"), "gradient"),
+    (dict(ensemble=0), "ensemble"),
+    (dict(holdout=0), "holdout"),
+    (dict(steps=-1), "steps"),
+    (dict(plant_spread=1.5), "plant_spread"),
+    (dict(screen=0), "screen"),
+    (dict(candidates=9, screen=4), "candidates"),
+    (dict(learning_rate=-1.0), "learning_rate"),
+    (dict(spsa_scale=0.0), "spsa_scale"),
+])
+def test_bad_tune_options_are_rejected_by_name(kwargs, match):
+    opts = dict(TINY, **kwargs)
+    with pytest.raises(ValueError, match=match):
+        fsmc.tune(PLANT, GAINS, TINY_SC, **opts)
+
+
+def test_bad_gains0_is_rejected_before_compiling():
+    with pytest.raises(ValueError, match="D"):
+        fsmc.tune(PLANT, GAINS.replace(D=jnp.array([50.0, -1.0, 50.0])), TINY_SC, **TINY)
