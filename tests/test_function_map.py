@@ -107,10 +107,13 @@ def test_linear_map_pieces_match_numpy():
     for _ in range(5):
         q, qd, qdd, u = (rng.normal(size=3) * 1e-6 for _ in range(4))
         j = jnp.asarray
-        np.testing.assert_allclose(fm.phi(j(q)), OTHER @ q, rtol=1e-14, atol=0)
+        # a dot product of n terms is exact to n*eps*sum|a_i b_i| (summation order may differ)
+        bound = lambda v: 3 * np.finfo(float).eps * (np.abs(OTHER) @ np.abs(v))
+        np.testing.assert_array_less(np.abs(fm.phi(j(q)) - OTHER @ q), bound(q) + 1e-300)
         np.testing.assert_allclose(fm.jacobian(j(q)), OTHER, rtol=0, atol=0)
-        np.testing.assert_allclose(fm.velocity(j(q), j(qd)), OTHER @ qd, rtol=1e-14, atol=0)
-        np.testing.assert_allclose(fm.acceleration(j(q), j(qd), j(qdd)), OTHER @ qdd, rtol=1e-14)
+        np.testing.assert_array_less(np.abs(fm.velocity(j(q), j(qd)) - OTHER @ qd), bound(qd) + 1e-300)
+        np.testing.assert_array_less(np.abs(fm.acceleration(j(q), j(qd), j(qdd)) - OTHER @ qdd),
+                                     bound(qdd) + 1e-300)
         np.testing.assert_array_equal(fm.curvature(j(q), j(qd)), 0.0)
         np.testing.assert_allclose(fm.to_robot(j(q), j(u)), np.linalg.solve(OTHER, u),
                                    rtol=1e-12, atol=1e-24)

@@ -167,7 +167,7 @@ def run_sweep(grid: dict[str, np.ndarray], out_dir, *, horizon: float = 10.0, ke
     labels = {"rms_error": "RMS error [m]", "rms_force": "RMS force (effort) [N]"}
     for m, label in labels.items():
         if len(names) == 2:
-            fig = tune_plots.heatmap(mean[m], grid[names[0]], grid[names[1]], names[0], names[1],
+            fig = tune_plots.heatmap(mean[m].T, grid[names[0]], grid[names[1]], names[0], names[1],
                                      f"{label}, mean over {keys} keys, {horizon:g} s",
                                      log=True, cbar_label=label, mark=tuple(mark))
         elif len(names) == 1:

@@ -110,13 +110,16 @@ OVERRIDES = {"steps": ("tune", "steps"), "horizon": ("scenario", "horizon"),
 
 
 def _typename(types: tuple) -> str:
-    return " or ".join("number" if t in _num else t.__name__ for t in types)
+    if types == _num:
+        return "a number"
+    names = {int: "an integer", str: "a string", bool: "a boolean (true/false)", list: "a list"}
+    return " or ".join(names.get(t, t.__name__) for t in types)
 
 
 def _check_value(where: str, value, types: tuple, check) -> None:
     ok_type = isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
     if not ok_type:
-        raise ValueError(f"{where} must be a {_typename(types)}, got {value!r}")
+        raise ValueError(f"{where} must be {_typename(types)}, got {value!r}")
     if isinstance(value, float) and not math.isfinite(value):
         raise ValueError(f"{where} must be finite, got {value!r}")
     if check is not None and not check(value):

@@ -1,0 +1,287 @@
+"""Figures of gain sweeps and tuning runs (matplotlib, object-oriented API; every function
+returns a `matplotlib.figure.Figure` and never shows it). The simulator never imports this
+module.
+
+- `heatmap`: a metric over a 2-D grid of two gains (e.g. RMS error over C x D from
+  `fsmc.sweep`), log colour scale and log gain axes, with the best cell and an optional
+  reference point (the paper gains) marked;
+- `sweep_curves`: a metric against one swept gain for several settings (mean over the
+  disturbance draws, with their min-max band);
+- `loss_curve`: a `TuneResult`'s training loss (log risk) per refined candidate;
+- `gains_history`: the refined candidates' gains over the steps, one panel per tuned field;
+- `tracking` / `holdout_trajectories`: function-space tracking error ``phi - phi_ref`` [nm]
+  of several runs on shared axes, per coordinate, and their leg forces [N].
+
+Example:
+    >>> C, D = np.geomspace(3, 300, 12), np.geomspace(5, 500, 12)
+    >>> CC, DD = np.meshgrid(C, D)                           # rows: D, columns: C
+    >>> out = fsmc.sweep(plant, fsmc.batch_gains(C=CC.ravel(), D=DD.ravel()), scenario,
+    ...                  keys=jax.random.split(jax.random.key(0), 4))
+    >>> rms = out["rms_error"].mean(axis=1).reshape(DD.shape)
+    >>> fig = fsmc.tune_plots.heatmap(1e9 * rms, C, D, "C [1/s]", "D [1/s]",
+    ...                               "RMS error", cbar_label="nm", mark=(30, 50))
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from matplotlib.colors import LogNorm, Normalize
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.ticker import MaxNLocator
+
+from fsmc.plots import FUNCTIONS, LEGS, NM, stride_for
+
+COORD_STYLES = ("-", "--", ":")  # function coordinate / leg 1, 2, 3
+
+
+# ---------------------------------------------------------------- sweeps
+
+def _edges(c: np.ndarray, log: bool) -> np.ndarray:
+    """Cell edges around sorted centres ``c``: geometric (``log``) or arithmetic midpoints."""
+    if c.size == 1:
+        return c * np.array([0.5, 2.0]) if log else c + np.array([-0.5, 0.5])
+    v = np.log(c) if log else c
+    mid = 0.5 * (v[1:] + v[:-1])
+    e = np.concatenate([[2 * v[0] - mid[0]], mid, [2 * v[-1] - mid[-1]]])
+    return np.exp(e) if log else e
+
+
+def _axis(v, name: str) -> np.ndarray:
+    a = np.asarray(v, dtype=float)
+    if a.ndim != 1 or a.size < 1 or not np.all(np.isfinite(a)):
+        raise ValueError(f"heatmap {name} must be a 1-D array of finite values, got shape {a.shape}")
+    if a.size > 1 and not np.all(np.diff(a) > 0):
+        raise ValueError(f"heatmap {name} must be strictly increasing, got {a}")
+    return a
+
+
+def heatmap(values, x, y, xname: str, yname: str, title: str = "", *, log: bool = True,
+            cbar_label: str = "", mark: tuple[float, float] | None = None,
+            mark_label: str = "paper gains", log_axes: bool = True,
+            best: str = "min") -> Figure:
+    """A metric over a grid: ``values[i, j]`` belongs to ``(x[j], y[i])``, i.e. the layout
+    of ``np.meshgrid(x, y)`` (rows vary ``y``). Reshape a sweep's flat ``(B,)`` result with
+    ``.reshape(len(y), len(x))``.
+
+    ``log``: logarithmic colour scale (errors and forces span decades); ``log_axes``: log
+    gain axes, cell edges at geometric midpoints. Non-finite cells (diverged runs) are drawn
+    grey. The best finite cell (``best="min"`` or ``"max"``) is marked with a star and its
+    value; ``mark=(x0, y0)`` adds a reference point, labelled ``mark_label``.
+    """
+    x, y = _axis(x, "x"), _axis(y, "y")
+    v = np.asarray(values, dtype=float)
+    if v.shape != (y.size, x.size):
+        raise ValueError(f"heatmap values must have shape (len(y), len(x)) = {(y.size, x.size)}, "
+                         f"got {v.shape}")
+    if best not in ("min", "max"):
+        raise ValueError(f"heatmap best must be 'min' or 'max', got {best!r}")
+    if log_axes and (np.any(x <= 0) or np.any(y <= 0)):
+        raise ValueError("heatmap log_axes needs positive x and y; pass log_axes=False")
+    ok = np.isfinite(v) & ((v > 0) if log else True)
+    data = np.ma.masked_array(v, mask=~ok)
+
+    fig = Figure(figsize=(6.4, 5.0), layout="constrained")
+    ax = fig.add_subplot()
+    if ok.any():
+        lo, hi = float(v[ok].min()), float(v[ok].max())
+        norm = LogNorm(lo, hi if hi > lo else lo * 1.01) if log else Normalize(lo, hi)
+    else:
+        norm = LogNorm(1.0, 10.0) if log else Normalize(0.0, 1.0)
+    cmap = _cmap()
+    mesh = ax.pcolormesh(_edges(x, log_axes), _edges(y, log_axes), data, cmap=cmap, norm=norm)
+    fig.colorbar(mesh, ax=ax, label=cbar_label)
+    if log_axes:
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+    ax.set_xlabel(xname)
+    ax.set_ylabel(yname)
+    ax.set_title(title)
+    if ok.any():
+        flat = np.where(ok, v, np.inf if best == "min" else -np.inf)
+        i, j = np.unravel_index(np.argmin(flat) if best == "min" else np.argmax(flat), v.shape)
+        ax.plot([x[j]], [y[i]], marker="*", ms=16, color="white", mec="black", ls="none",
+                label=f"best: {v[i, j]:.3g} at ({x[j]:.3g}, {y[i]:.3g})")
+    if mark is not None:
+        ax.plot([mark[0]], [mark[1]], marker="o", ms=9, mfc="none", mec="red", mew=2,
+                ls="none", label=mark_label)
+    if ok.any() or mark is not None:
+        fig.legend(loc="outside lower center", ncol=2, fontsize="small")
+    if not ok.all():
+        ax.text(0.99, 0.01, "grey: diverged / non-finite", transform=ax.transAxes,
+                ha="right", va="bottom", fontsize="x-small")
+    return fig
+
+
+def _cmap():
+    import matplotlib
+
+    return matplotlib.colormaps["viridis"].with_extremes(bad="0.75")
+
+
+def sweep_curves(x, curves: Mapping[str, np.ndarray], xname: str, yname: str,
+                 title: str = "", *, logx: bool = True, logy: bool = True) -> Figure:
+    """One metric against a swept gain ``x`` (B,) for several settings: ``curves`` maps a
+    label to a `fsmc.sweep` result (B, K); each is drawn as its mean over the K draws with a
+    min-max band."""
+    x = _axis(x, "x")
+    fig = Figure(figsize=(7.0, 4.5), layout="constrained")
+    ax = fig.add_subplot()
+    for i, (label, vals) in enumerate(curves.items()):
+        a = np.asarray(vals, dtype=float)
+        if a.ndim == 1:
+            a = a[:, None]
+        if a.shape[0] != x.size:
+            raise ValueError(f"sweep_curves {label!r} has {a.shape[0]} rows for {x.size} x values")
+        style = COORD_STYLES[i % len(COORD_STYLES)]
+        ax.plot(x, a.mean(axis=1), color=f"C{i}", ls=style, marker="o", ms=3, label=label)
+        if a.shape[1] > 1:
+            ax.fill_between(x, a.min(axis=1), a.max(axis=1), color=f"C{i}", alpha=0.15, lw=0)
+    if logx:
+        ax.set_xscale("log")
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(xname)
+    ax.set_ylabel(yname)
+    ax.set_title(title)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize="small")
+    return fig
+
+
+# ---------------------------------------------------------------- tuning runs
+
+def _refinement(result) -> np.ndarray:
+    h = np.asarray(result.history_candidates, dtype=float)
+    if h.ndim != 2 or h.shape[0] == 0:
+        raise ValueError("result has no refinement history (history_candidates is empty; "
+                         "a random_search result has none)")
+    return h
+
+
+def best_candidate(result) -> int:
+    """The refined candidate to highlight: the selected one where refinement won, else the
+    one with the lowest final training loss."""
+    sel = tuple(result.selected)
+    if sel and sel[0] == "refined":
+        return int(sel[1])
+    h = _refinement(result)
+    return int(np.nanargmin(np.where(np.isfinite(h[-1]), h[-1], np.inf)))
+
+
+def loss_curve(result, title: str = "") -> Figure:
+    """Training loss ``log(risk)`` of each refined candidate against the step (the loss of
+    the gains the step started from, on that step's fresh ensemble); the highlighted
+    candidate is the selected one, and where the winner was a snapshot, the step it was
+    taken after is marked."""
+    h = _refinement(result)
+    steps = np.arange(h.shape[0])
+    best = best_candidate(result)
+    fig = Figure(figsize=(7.5, 4.5), layout="constrained")
+    ax = fig.add_subplot()
+    for c in range(h.shape[1]):
+        if c != best:
+            ax.plot(steps, h[:, c], color="0.55", lw=0.9, alpha=0.8,
+                    label="other candidates" if c == (1 if best == 0 else 0) else None)
+    ax.plot(steps, h[:, best], color="C3", lw=2.0, label=f"candidate {best} (selected)"
+            if tuple(result.selected)[:1] == ("refined",) else f"candidate {best} (lowest)")
+    sel = tuple(result.selected)
+    if sel and sel[0] == "refined" and len(sel) > 2 and 0 < int(sel[2]) <= h.shape[0]:
+        s = int(sel[2])
+        ax.axvline(s, color="C3", ls=":", lw=1.0, label=f"selected after step {s}")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("step")
+    ax.set_ylabel("training loss  log(risk of objective)")
+    ax.set_title(title or "Refinement: training loss per candidate")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    return fig
+
+
+def gains_history(result, title: str = "", *, gains0=None) -> Figure:
+    """The refined candidates' gains over the steps: one panel per tuned field (log y), a
+    colour per candidate (the selected one drawn heavier) and a line style per coordinate;
+    ``gains0`` (a `Gains`) adds the starting gains as grey horizontal lines."""
+    hist = result.gains_history
+    if not hist:
+        raise ValueError("result has no gains history (a random_search result has none)")
+    fields = [p for p in result.params if p in hist] or list(hist)
+    best = best_candidate(result)
+    fig = Figure(figsize=(7.5, 2.3 * len(fields) + 0.6), layout="constrained")
+    axes = fig.subplots(len(fields), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, f in zip(axes, fields):
+        a = np.asarray(hist[f], dtype=float)  # (steps, candidates, 3)
+        steps = np.arange(1, a.shape[0] + 1)
+        for c in range(a.shape[1]):
+            for j in range(a.shape[2]):
+                ax.plot(steps, a[:, c, j], color=f"C{c}", ls=COORD_STYLES[j % 3],
+                        lw=1.8 if c == best else 0.8, alpha=1.0 if c == best else 0.6)
+        if gains0 is not None:
+            for j, v in enumerate(np.asarray(getattr(gains0, f), dtype=float)):
+                ax.axhline(v, color="0.4", ls=COORD_STYLES[j % 3], lw=0.8)
+        ax.set_yscale("log")
+        ax.set_ylabel(f)
+        ax.grid(alpha=0.3, which="both")
+    n_cand = np.shape(hist[fields[0]])[1]
+    handles = [Line2D([], [], color=f"C{c}", lw=1.8 if c == best else 0.8,
+                      label=f"candidate {c}" + (" (highlighted)" if c == best else ""))
+               for c in range(n_cand)]
+    handles += [Line2D([], [], color="0.3", ls=COORD_STYLES[j], label=f"coordinate / leg {j + 1}")
+                for j in range(3)]
+    fig.legend(handles=handles, loc="outside lower center", ncol=min(n_cand + 3, 4),
+               fontsize="small")
+    axes[-1].xaxis.set_major_locator(MaxNLocator(integer=True))
+    axes[-1].set_xlabel("step")
+    fig.suptitle(title or "Gains over the refinement")
+    return fig
+
+
+# ---------------------------------------------------------------- trajectories
+
+def tracking(trajs: Mapping[str, object], title: str = "", *, stride: int | None = None,
+             linthresh_nm: float | None = None) -> Figure:
+    """Several runs (label -> `Trajectory`) on shared axes: the function-space tracking error
+    ``phi - phi_ref`` [nm] of each coordinate (eq. 26) and the leg forces F [N] (line style
+    per leg). The RMS error of each run is in its legend entry. ``linthresh_nm`` switches the
+    error axes to symmetric-log, linear within that band."""
+    if not trajs:
+        raise ValueError("tracking needs at least one trajectory, got none")
+    fig = Figure(figsize=(11.0, 8.0), layout="constrained")
+    axes = fig.subplots(4, 1, sharex=True)
+    fig.suptitle(title or "Function-space tracking error and leg forces")
+    for c, (label, traj) in enumerate(trajs.items()):
+        t = np.asarray(traj.t)
+        s = stride_for(t.shape[0]) if stride is None else int(stride)
+        err = np.asarray(traj.phi) - np.asarray(traj.phi_ref)
+        rms = NM * np.sqrt(np.mean(err**2))
+        force = np.asarray(traj.force)
+        for i in range(3):
+            axes[i].plot(t[::s], NM * err[::s, i], color=f"C{c}", lw=0.8,
+                         label=f"{label}: RMS {rms:.3g} nm" if i == 0 else None)
+        for j in range(3):
+            axes[3].plot(t[::s], force[::s, j], color=f"C{c}", lw=0.6, ls=COORD_STYLES[j],
+                         alpha=0.8)
+    for i, name in enumerate(FUNCTIONS):
+        axes[i].set_ylabel(f"{name}\nphi - phi_ref [nm]")
+        if linthresh_nm is not None:
+            axes[i].set_yscale("symlog", linthresh=linthresh_nm)
+    axes[3].set_ylabel("leg forces F [N]")
+    axes[3].set_xlabel("t [s]")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.axhline(0.0, color="0.5", lw=0.5)
+    axes[0].legend(fontsize="small", loc="upper right")
+    axes[3].legend(handles=[Line2D([], [], color="0.3", lw=0.8, ls=COORD_STYLES[j], label=LEGS[j])
+                            for j in range(3)], fontsize="x-small", loc="upper right", ncol=3)
+    return fig
+
+
+def holdout_trajectories(traj_before, traj_after, title: str = "", *,
+                         labels: tuple[str, str] = ("before (gains0)", "after (tuned)"),
+                         stride: int | None = None) -> Figure:
+    """`tracking` of the starting and the tuned gains on one held-out disturbance."""
+    return tracking({labels[0]: traj_before, labels[1]: traj_after},
+                    title or "Held-out disturbance: before and after tuning", stride=stride)
+

@@ -1,0 +1,118 @@
+"""Tuning studies (TOML), the sweep and tune jobs and their command line."""
+
+import json
+import subprocess
+import sys
+import tomllib
+
+import jax
+import numpy as np
+import pytest
+
+import fsmc
+from fsmc import jobs, study
+from fsmc.cli import main
+
+
+def test_default_study_file_equals_built_in_defaults():
+    with open(study.DEFAULT_STUDY, "rb") as f:
+        data = tomllib.load(f)
+    built_in = {t: {k: spec[0] for k, spec in keys.items()} for t, keys in study.SCHEMA.items()}
+    for table, keys in data.items():
+        for key, value in keys.items():
+            assert built_in[table][key] == value, f"{table}.{key}"
+    assert study.load().values == study.from_dict({}).values
+
+
+def test_overrides_apply_and_build_the_run():
+    st = study.load(steps=3, horizon=0.01, seed=5)
+    kw = st.tune_kwargs()
+    assert kw["steps"] == 3 and kw["scenario"].n_steps == 100
+    assert kw["gradient"] == "spsa" and kw["params"] == ("C", "D", "g", "g_v")
+    assert np.array_equal(jax.random.key_data(kw["key"]), jax.random.key_data(jax.random.key(5)))
+
+
+@pytest.mark.parametrize("data, match", [
+    ({"tunes": {}}, r"unknown table \[tunes\]"),
+    ({"tune": {"stepz": 3}}, "unknown key tune.stepz"),
+    ({"tune": {"steps": -3}}, "tune.steps is out of range: -3"),
+    ({"tune": {"steps": 2.5}}, "tune.steps must be an integer"),
+    ({"tune": {"ensemble": True}}, "tune.ensemble"),
+    ({"tune": {"risk": "cvar:2"}}, "tune.risk"),
+    ({"tune": {"objective": "speed"}}, "tune.objective"),
+    ({"tune": {"params": ["C", "Z"]}}, "tune.params"),
+    ({"tune": {"gradient": "adjoint"}}, "tune.gradient"),
+    ({"scenario": {"horizon": 0}}, "scenario.horizon is out of range"),
+    ({"plant": {"spread": 1.0}}, "plant.spread is out of range"),
+    ({"controller": {"estimator": "kalman"}}, r"\[controller\].*estimator"),
+    ({"optimizer": {"learning_rate": "fast"}}, "optimizer.learning_rate must be a number"),
+    ({"scenario": 3}, "scenario must be a table"),
+])
+def test_bad_studies_are_rejected_by_name(data, match):
+    with pytest.raises(ValueError, match=match):
+        study.from_dict(data)
+
+
+def test_bad_study_file_is_rejected(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[tune\nsteps = 3\n")
+    with pytest.raises(ValueError, match="not valid TOML"):
+        study.load(bad)
+    with pytest.raises(ValueError, match="does not exist"):
+        study.load(tmp_path / "missing.toml")
+
+
+def test_cli_rejects_bad_study_and_grid_before_running(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[tune]\nstepz = 3\n")
+    for argv, match in ((["tune", str(bad)], "unknown key tune.stepz"),
+                        (["tune", "--steps", "-1"], "--steps"),
+                        (["sweep", "--grid", "C=3:300"], "NAME=LO:HI:N"),
+                        (["sweep", "--grid", "X=1:2:3"], "'X' is not a gain"),
+                        (["sweep", "--grid", "C=0:2:3"], "0 < LO <= HI")):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        assert match in capsys.readouterr().err
+
+
+def test_parse_grid_is_log_spaced():
+    g = jobs.parse_grid(["C=3:300:3", "g_v=100:100:1"])
+    np.testing.assert_allclose(g["C"], [3.0, 30.0, 300.0])
+    np.testing.assert_allclose(g["g_v"], [100.0])
+
+
+def test_sweep_job_writes_heatmaps_and_the_raw_numbers(tmp_path):
+    grid = jobs.parse_grid(["C=10:90:3", "D=20:80:2"])
+    s = jobs.run_sweep(grid, tmp_path, horizon=0.01, keys=2, progress=False)
+    assert {p.name for p in tmp_path.iterdir()} >= {"sweep.npz", "sweep.json", "rms_error.png",
+                                                   "rms_force.png"}
+    raw = np.load(tmp_path / "sweep.npz")
+    assert raw["rms_error"].shape == (3, 2, 2)
+    ref = fsmc.sweep(fsmc.paper_plant(), fsmc.batch_gains(C=[30.0], D=[80.0]),
+                     fsmc.paper_scenario(0.01), keys=jax.random.split(jax.random.key(0), 2),
+                     progress=False)
+    np.testing.assert_allclose(raw["rms_error"][1, 1], ref["rms_error"][0], rtol=1e-10)
+    assert json.loads((tmp_path / "sweep.json").read_text())["configurations"] == 6
+    assert s["best"]["rms_error"] == pytest.approx(np.nanmin(raw["rms_error"].mean(axis=-1)))
+
+
+def test_tune_job_writes_result_and_resumes(tmp_path):
+    st = study.from_dict({"scenario": {"horizon": 0.01},
+                          "tune": {"steps": 2, "screen": 3, "candidates": 2, "ensemble": 2,
+                                   "holdout": 2, "checkpoint_every": 1}})
+    r = jobs.run_tune_study(st, tmp_path, progress=False)
+    saved = json.loads((tmp_path / "result.json").read_text())
+    assert set(saved["holdout"]) == {"paper", "random_search", "tuned"}
+    assert saved["simulations"]["tuned"] == saved["simulations"]["random_search"] == r["simulations"]["tuned"]
+    for name in ("loss.png", "gains.png", "holdout.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    again = jobs.run_tune_study(st, tmp_path, progress=False)  # from the finished checkpoint
+    assert again["gains"]["tuned"] == saved["gains"]["tuned"]
+
+
+def test_console_script_help_lists_every_command():
+    out = subprocess.run([sys.executable, "-m", "fsmc.cli", "--help"], capture_output=True,
+                         text=True, check=True).stdout
+    for cmd in ("reproduce", "tune", "sweep", "bench"):
+        assert cmd in out
