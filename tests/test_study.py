@@ -28,6 +28,7 @@ def test_overrides_apply_and_build_the_run():
     st = study.load(steps=3, horizon=0.01, seed=5)
     kw = st.tune_kwargs()
     assert kw["steps"] == 3 and kw["scenario"].n_steps == 100
+    assert (kw["learning_rate"], kw["clip"], kw["decay_steps"], kw["decay_rate"]) == (0.05, 1.0, 50, 0.5)
     assert kw["gradient"] == "spsa" and kw["params"] == ("C", "D", "g", "g_v")
     assert np.array_equal(jax.random.key_data(kw["key"]), jax.random.key_data(jax.random.key(5)))
 
@@ -47,6 +48,9 @@ def test_overrides_apply_and_build_the_run():
     ({"controller": {"estimator": "kalman"}}, r"\[controller\].*estimator"),
     ({"optimizer": {"learning_rate": "fast"}}, "optimizer.learning_rate must be a number"),
     ({"scenario": 3}, "scenario must be a table"),
+    ({"tune": {"params": ["C", "C"]}}, "tune.params has duplicates"),
+    ({"tune": {"params": ["Gamma"]}}, "cannot be tuned in log space"),
+    ({"tune": {"weights": [True]}}, "tune.weights"),
 ])
 def test_bad_studies_are_rejected_by_name(data, match):
     with pytest.raises(ValueError, match=match):

@@ -263,3 +263,62 @@ def test_bad_tune_options_are_rejected_by_name(kwargs, match):
 def test_bad_gains0_is_rejected_before_compiling():
     with pytest.raises(ValueError, match="D"):
         fsmc.tune(PLANT, GAINS.replace(D=jnp.array([50.0, -1.0, 50.0])), TINY_SC, **TINY)
+
+
+def test_a_diverged_run_scores_infinity():
+    """A diverged rollout freezes its state (which can score well); the objective rejects it."""
+    plant = PLANT.replace(quantum=jnp.asarray(0.0), force_limit=jnp.full(3, 1e30))
+    ctrl = fsmc.Controller(estimator="previous", saturation="hard")
+    sc = fsmc.paper_scenario(horizon=0.05)
+    obj = objectives.make_objective("rms_error")
+    keys = jax.random.split(jax.random.key(0), 2)
+    for d, diverges in ((1e6, True), (50.0, False)):
+        g = GAINS.replace(D=jnp.full(3, d))
+        m = fsmc.evaluate(plant, g, sc, controller=ctrl, key=keys[0])
+        assert bool(m["diverged"]) == diverges and np.isfinite(float(m["rms_error"]))
+        v = obj(plant, g, sc, keys[0], None, ctrl)
+        assert np.isinf(float(v)) == diverges
+    study = tune_mod.Study(plant, GAINS, sc, ctrl, None, ("D",), obj, objectives.parse_risk("mean"), 2, 0.0)
+    bad = jnp.log(jnp.full((1, 3), 1e6))
+    assert np.isinf(np.asarray(study.batch_loss(bad[None], keys))).all()
+
+
+def test_checkpoint_of_other_tuning_settings_is_an_error(tmp_path):
+    fsmc.tune(PLANT, GAINS, TINY_SC, gradient="spsa", checkpoint_dir=tmp_path, **dict(TINY, steps=2))
+    for other in (dict(gradient="pathwise"), dict(gradient="spsa", learning_rate=0.5),
+                  dict(gradient="spsa", spsa_scale=0.2), dict(gradient="spsa", decay_steps=10)):
+        with pytest.raises(ValueError, match="different study"):
+            fsmc.tune(PLANT, GAINS, TINY_SC, checkpoint_dir=tmp_path, **dict(TINY, steps=4, **other))
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(c=[1.0, 2.0]), "no field 'c'"),
+    (dict(C=5.0), r"C must be a \(B,\) or \(B, 3\) array"),
+    (dict(C=np.ones((2, 2))), r"C must be a \(B,\) or \(B, 3\) array"),
+    (dict(), "at least one field"),
+])
+def test_batch_gains_rejects_bad_axes(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        fsmc.batch_gains(**kwargs)
+
+
+def test_tune_rejects_bad_key_alpha_and_simulations():
+    with pytest.raises(ValueError, match="key must be one PRNG key"):
+        fsmc.tune(PLANT, GAINS, TINY_SC, **dict(TINY, key=0))
+    with pytest.raises(ValueError, match="alpha"):
+        fsmc.tune(PLANT, GAINS.replace(alpha=jnp.zeros(3)), TINY_SC, params=("alpha",), **TINY)
+    with pytest.raises(ValueError, match="simulations"):
+        fsmc.random_search(PLANT, GAINS, TINY_SC, simulations="10")
+
+
+def test_sweep_checks_the_function_map_and_environment_like_simulate():
+    singular = fsmc.FunctionMap.nonlinear(lambda q: jnp.stack([q[0] ** 2, q[1], q[2]]))
+    keys = jax.random.split(jax.random.key(0), 2)
+    with pytest.raises(ValueError, match="rank"):
+        fsmc.sweep(PLANT, fsmc.batch_gains(C=[30.0]), SHORT, keys=keys,
+                   controller=fsmc.Controller(function_map=singular))
+    env = fsmc.Environment.create(position=1e-6, stiffness=1e5, damping=0.0)
+    for bad, match in ((env.replace(mode="exat"), "Environment.mode"),
+                       (env.replace(mode="smooth", width=-1.0), "Environment.width")):
+        with pytest.raises(ValueError, match=match):
+            fsmc.sweep(PLANT, fsmc.batch_gains(C=[30.0]), SHORT, keys=keys, environment=bad)

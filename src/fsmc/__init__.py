@@ -16,6 +16,19 @@ from fsmc.tune_result import TuneResult
 
 __version__ = "0.1.0"
 
+# Submodules with heavier imports (matplotlib, ipywidgets) load on first use: fsmc.study,
+# fsmc.reproduce, fsmc.plots, ... (fsmc.tune and fsmc.simulate are the functions).
+_LAZY = ("bench", "interaction_plots", "jobs", "plots", "reproduce", "study", "tune_plots",
+         "widgets")
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return importlib.import_module(f"fsmc.{name}")
+    raise AttributeError(f"module 'fsmc' has no attribute {name!r}")
+
 __all__ = [
     "Controller", "Environment", "EQ26", "FunctionMap", "Gains", "Plant", "Scenario",
     "Trajectory", "function_disturbance", "metrics", "paper_gains", "paper_plant",

@@ -114,7 +114,10 @@ def _run_tune(args) -> int:
         args.parser.error(str(err))
     name = Path(args.study).stem if args.study else "paper"
     out = args.out or f"results/tune/{name}"
-    r = jobs.run_tune_study(st, out, progress=not args.no_progress)
+    try:  # checks inside tune (e.g. a foreign checkpoint in --out) run before any compile
+        r = jobs.run_tune_study(st, out, progress=not args.no_progress)
+    except ValueError as err:
+        args.parser.error(str(err))
     h = r["holdout"]
     print(f"held-out RMS error: paper {h['paper']['rms_error']:.3e} m, random search "
           f"{h['random_search']['rms_error']:.3e} m, tuned {h['tuned']['rms_error']:.3e} m "
@@ -157,9 +160,12 @@ def _run_sweep(args) -> int:
     s = jobs.run_sweep(grid, args.out, horizon=args.horizon, keys=args.keys,
                        controller=Controller(estimator=args.estimator),
                        progress=not args.no_progress)
-    best = ", ".join(f"{k}={v:.4g}" for k, v in s["best"]["gains"].items())
-    print(f"{s['configurations']} gain sets x {args.keys} keys in {s['wall_time_s']:.1f} s; "
-          f"best mean RMS error {s['best']['rms_error']:.3e} m at {best}")
+    head = f"{s['configurations']} gain sets x {args.keys} keys in {s['wall_time_s']:.1f} s; "
+    if s["best"] is None:
+        print(head + "every gain set diverged")
+    else:
+        best = ", ".join(f"{k}={v:.4g}" for k, v in s["best"]["gains"].items())
+        print(head + f"best mean RMS error {s['best']['rms_error']:.3e} m at {best}")
     print(f"wrote {len(s['files'])} files to {args.out}")
     return 0
 

@@ -56,6 +56,8 @@ def contact_force(env: Environment, q: jax.Array, qd: jax.Array) -> jax.Array:
     raw = env.stiffness * p + env.damping * qd
     if env.mode == "exact":
         return jnp.where(p > 0, jnp.maximum(raw, 0.0), 0.0)
+    if env.mode != "smooth":
+        raise ValueError(f"Environment.mode must be one of {MODES}, got {env.mode!r}")
     w = jnp.asarray(env.width, q.dtype)
     fw = jnp.maximum(env.stiffness * w, 1e-12)  # force scale of the smoothing [N]
     gate = jax.nn.sigmoid(p / w)

@@ -151,16 +151,17 @@ def run_sweep(grid: dict[str, np.ndarray], out_dir, *, horizon: float = 10.0, ke
     mean = {m: np.mean(np.where(raw["diverged"], np.nan, v), axis=1).reshape(shape)
             for m, v in raw.items() if m != "diverged"}
     flat = np.where(np.isfinite(mean["rms_error"]), mean["rms_error"], np.inf).ravel()
-    best = np.unravel_index(int(np.argmin(flat)), shape)
+    best = np.unravel_index(int(np.argmin(flat)), shape) if np.isfinite(flat).any() else None
     summary = {
         "axes": {n: grid[n].tolist() for n in names}, "horizon_s": horizon, "keys": keys,
         "controller": repr(controller), "wall_time_s": wall,
         "configurations": int(np.prod(shape)), "diverged": int(np.sum(np.any(raw["diverged"], axis=1))),
-        "best": {"gains": {n: float(grid[n][i]) for n, i in zip(names, best)},
-                 **{m: float(mean[m][best]) for m in mean}},
+        "best": None if best is None else {
+            "gains": {n: float(grid[n][i]) for n, i in zip(names, best)},
+            **{m: float(mean[m][best]) for m in mean}},
         "mean_over_keys": {m: np.where(np.isfinite(v), v, None).tolist() for m, v in mean.items()},
     }
-    (out / "sweep.json").write_text(json.dumps(summary, indent=2))
+    (out / "sweep.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
     files.append(str(out / "sweep.json"))
     paper = paper_gains()
     mark = [float(np.asarray(getattr(paper, n))[0]) for n in names]

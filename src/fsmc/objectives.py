@@ -28,7 +28,9 @@ class Objective:
 def _metric_objective(names: tuple[str, ...], weights: tuple[float, ...]) -> Callable:
     def fn(plant, gains, scenario, key, env, ctrl):
         out = rollout_metrics(plant, gains, scenario, key, env, ctrl)
-        return sum(w * out[n] for n, w in zip(names, weights))
+        value = sum(w * out[n] for n, w in zip(names, weights))
+        # a diverged run freezes its state, and a frozen state can score well: reject it
+        return jnp.where(out["diverged"], jnp.inf, value)
 
     return fn
 
@@ -37,7 +39,8 @@ def _trajectory_objective(f: Callable) -> Callable:
     from fsmc.simulate import _simulate
 
     def fn(plant, gains, scenario, key, env, ctrl):
-        return f(_simulate(plant, gains, scenario, key, env, ctrl))
+        traj = _simulate(plant, gains, scenario, key, env, ctrl)
+        return jnp.where(traj.diverged, jnp.inf, f(traj))
 
     return fn
 

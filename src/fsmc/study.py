@@ -24,6 +24,7 @@ setting), and an unknown table or key, or a value of the wrong type or range, ra
     [tune]                     # fsmc.tune
     params = ["C", "D", "g", "g_v"]
     objective = "rms_error"    # a metric, or a list of metrics with `weights`
+    weights = [1.0]            # (optional) one weight per objective metric
     risk = "mean"              # "mean", "max", "cvar:ALPHA"
     ensemble = 8
     holdout = 16
@@ -41,8 +42,9 @@ setting), and an unknown table or key, or a value of the wrong type or range, ra
     decay_rate = 0.5
 
 Example:
-    >>> study = fsmc.study.load("tuning/paper.toml", steps=10)
-    >>> res = fsmc.tune(**study.tune_kwargs())
+    >>> from fsmc import study
+    >>> st = study.load("tuning/paper.toml", steps=10)
+    >>> res = fsmc.tune(**st.tune_kwargs())
 """
 
 from __future__ import annotations
@@ -160,8 +162,7 @@ class Study:
         t = self.values["tune"]
         return dict(self.common_kwargs(), steps=t["steps"], screen=t["screen"],
                     candidates=t["candidates"], gradient=t["gradient"],
-                    optimizer=self.optimizer(),
-                    learning_rate=self.values["optimizer"]["learning_rate"],
+                    **self.values["optimizer"],
                     checkpoint_every=t["checkpoint_every"], checkpoint_dir=checkpoint_dir,
                     progress=progress)
 
@@ -199,7 +200,16 @@ def from_dict(data: dict, name: str = "study", **overrides) -> Study:
     for key in ("params",) + (("objective",) if isinstance(t["objective"], list) else ()):
         if not t[key] or not all(isinstance(p, str) for p in t[key]):
             raise ValueError(f"{name}: tune.{key} must be a non-empty list of names, got {t[key]!r}")
-    if t["weights"] is not None and not all(isinstance(w, _num) for w in t["weights"]):
+    if len(set(t["params"])) != len(t["params"]):
+        raise ValueError(f"{name}: tune.params has duplicates: {t['params']}")
+    g0 = paper_gains()
+    zero = [p for p in t["params"] if p in g0._shapes and p != "alpha"
+            and float(getattr(g0, p).min()) <= 0]
+    if zero:
+        raise ValueError(f"{name}: tune.params: {zero} are 0 in the paper gains and cannot be "
+                         "tuned in log space")
+    if t["weights"] is not None and not all(isinstance(w, _num) and not isinstance(w, bool)
+                                            for w in t["weights"]):
         raise ValueError(f"{name}: tune.weights must be a list of numbers, got {t['weights']!r}")
     try:
         Controller(**values["controller"])

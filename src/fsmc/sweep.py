@@ -21,7 +21,7 @@ from fsmc.evaluate import check_metrics, rollout_metrics
 from fsmc.gains import Gains
 from fsmc.plant import Plant
 from fsmc.scenario import Scenario
-from fsmc.validate import check_environment, check_gains, check_plant, check_scenario
+from fsmc.validate import check_inputs
 
 
 def batch_gains(**axes) -> Gains:
@@ -37,6 +37,15 @@ def batch_gains(**axes) -> Gains:
     from fsmc.gains import paper_gains
 
     base = paper_gains()
+    if not axes:
+        raise ValueError(f"batch_gains needs at least one field to vary; fields: {sorted(base._shapes)}")
+    unknown = sorted(set(axes) - set(base._shapes))
+    if unknown:
+        raise ValueError(f"batch_gains: Gains has no field {unknown[0]!r}; fields: {sorted(base._shapes)}")
+    for k, v in axes.items():
+        shape = np.shape(v)
+        if len(shape) not in (1, 2) or shape[0] < 1 or (len(shape) == 2 and shape[1] != 3):
+            raise ValueError(f"batch_gains: {k} must be a (B,) or (B, 3) array with B >= 1, got shape {shape}")
     sizes = {k: np.shape(v)[0] for k, v in axes.items()}
     if len(set(sizes.values())) > 1:
         raise ValueError(f"batch_gains axes must have equal lengths, got {sizes}")
@@ -106,18 +115,13 @@ def sweep(plant: Plant, gains_batch: Gains, scenario: Scenario, *,
         (3, 4)
     """
     metrics = tuple(dict.fromkeys(("rms_error",) + check_metrics(metrics) + ("diverged",)))
-    if not isinstance(controller, Controller):
-        raise ValueError(f"controller must be a fsmc.Controller, got {type(controller).__name__}")
-    check_plant(plant)
-    check_gains(gains_batch, batch_ndim=1)
-    check_scenario(scenario)
-    check_environment(environment)
+    check_inputs(plant, gains_batch, scenario, controller, environment, gains_batch_ndim=1)
     n_keys = _check_keys(keys)
     b = gains_batch.C.shape[0]
     n_dev = jax.device_count()
     if chunk_size is None:
         chunk_size = max(1, 2048 // max(n_keys, 1))
-    if not isinstance(chunk_size, int) or chunk_size < 1:
+    if not isinstance(chunk_size, int) or isinstance(chunk_size, bool) or chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
     chunk_size = min(chunk_size, b)
     chunk_size = -(-chunk_size // n_dev) * n_dev  # a multiple of the device count

@@ -36,7 +36,7 @@ from fsmc.gains import Gains
 from fsmc.objectives import Objective, make_objective, parse_risk, risk_reduce
 from fsmc.plant import Plant
 from fsmc.scenario import Scenario
-from fsmc.validate import check_environment, check_gains, check_plant, check_scenario
+from fsmc.validate import check_inputs
 from fsmc.tune_result import TuneResult
 
 TUNABLE = ("C", "D", "Q", "g", "g_v", "rho", "alpha", "Gamma", "K_f")
@@ -194,22 +194,21 @@ def _chunked(fn, xs: np.ndarray, keys, chunk: int = 16) -> np.ndarray:
 # ---------------------------------------------------------------- public entry points
 
 def _check_common(plant, gains0, scenario, controller, environment, params, ensemble,
-                  plant_spread, holdout, steps):
-    if not isinstance(controller, Controller):
-        raise ValueError(f"controller must be a fsmc.Controller, got {type(controller).__name__}")
-    check_plant(plant)
-    check_gains(gains0)
-    check_scenario(scenario)
-    check_environment(environment)
+                  plant_spread, holdout, steps, key):
+    check_inputs(plant, gains0, scenario, controller, environment, key)
     params = tuple(params)
     if not params:
         raise ValueError("params must name at least one gain to tune")
     for p in params:
         if p not in TUNABLE:
             raise ValueError(f"params: {p!r} is not a tunable gain; choose from {TUNABLE}")
-        if p != "alpha" and np.any(np.asarray(getattr(gains0, p)) <= 0):
+        v = np.asarray(getattr(gains0, p))
+        if p == "alpha" and np.any((v <= 0) | (v >= 1)):
+            raise ValueError(f"params: gains0.alpha = {v} must lie in (0, 1) to be tuned (logit "
+                             "parameterisation)")
+        if p != "alpha" and np.any(v <= 0):
             raise ValueError(
-                f"params: gains0.{p} = {np.asarray(getattr(gains0, p))} must be positive to be "
+                f"params: gains0.{p} = {v} must be positive to be "
                 "tuned (log parameterisation); start from a small positive value"
             )
     if len(set(params)) != len(params):
@@ -232,7 +231,8 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
          holdout: int = 16, checkpoint_dir: str | None = None, progress: bool = True,
          screen: int = 64, candidates: int = 4, learning_rate: float = 0.05,
          checkpoint_every: int = 5, environment: Environment | None = None,
-         gradient: str = "pathwise", spsa_scale: float = 0.1, spsa_directions: int = 2) -> TuneResult:
+         gradient: str = "pathwise", spsa_scale: float = 0.1, spsa_directions: int = 2,
+         clip: float = 1.0, decay_steps: int = 50, decay_rate: float = 0.5) -> TuneResult:
     """Tune ``params`` of ``gains0`` for a robust objective; returns a `TuneResult`.
 
     ``objective``: a metric name (``rms_error``, ``max_error``, ``rms_force``/``effort``,
@@ -242,7 +242,13 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
     friction and gravity load per member by U(1-s, 1+s)). ``holdout`` keys, disjoint from the
     training stream, are evaluated before and after. With ``checkpoint_dir`` the run saves
     itself atomically every ``checkpoint_every`` steps and resumes from there when called again
-    (more ``steps`` continue it).
+    (more ``steps`` continue it); a checkpoint written with other settings is an error. The
+    default optimiser is ``optax.chain(clip_by_global_norm(clip), adam(exponential_decay(
+    learning_rate, decay_steps, decay_rate)))``; a custom ``optimizer`` is not part of the
+    checkpoint's fingerprint (only its parameter structure is), so resume it with the same one.
+    ``gradient``: ``"pathwise"`` (autodiff through the rollout) or ``"spsa"`` (antithetic
+    Rademacher perturbations of relative size ``spsa_scale`` in log-gain space,
+    ``spsa_directions`` per step, common disturbance keys; README "Tuning").
 
     Example:
         >>> res = fsmc.tune(plant, fsmc.paper_gains(), fsmc.paper_scenario(horizon=1.0),
@@ -250,7 +256,7 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
         >>> res.holdout_after["rms_error"] < res.holdout_before["rms_error"]
     """
     params = _check_common(plant, gains0, scenario, controller, environment, params, ensemble,
-                           plant_spread, holdout, steps)
+                           plant_spread, holdout, steps, key)
     for name, v in (("screen", screen), ("candidates", candidates), ("checkpoint_every", checkpoint_every)):
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:
             raise ValueError(f"{name} must be an int >= 1, got {v!r}")
@@ -262,8 +268,12 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
         raise ValueError(f"spsa_scale must be in (0, 1], got {spsa_scale!r}")
     if not isinstance(spsa_directions, int) or isinstance(spsa_directions, bool) or spsa_directions < 1:
         raise ValueError(f"spsa_directions must be an int >= 1, got {spsa_directions!r}")
-    if not (isinstance(learning_rate, (int, float)) and learning_rate > 0):
-        raise ValueError(f"learning_rate must be positive, got {learning_rate!r}")
+    for name, v, ok in (("learning_rate", learning_rate, lambda v: v > 0),
+                        ("clip", clip, lambda v: v > 0), ("decay_rate", decay_rate, lambda v: 0 < v <= 1)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not ok(v):
+            raise ValueError(f"{name} is out of range or not a number: {v!r}")
+    if not isinstance(decay_steps, int) or isinstance(decay_steps, bool) or decay_steps < 1:
+        raise ValueError(f"decay_steps must be an int >= 1, got {decay_steps!r}")
     obj = make_objective(objective, weights)
     risk_spec = parse_risk(risk)
     if key is None:
@@ -271,9 +281,11 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
     train_stream, holdout_key, screen_seed = jax.random.split(key, 3)
     study = Study(plant, gains0, scenario, controller, environment, params, obj, risk_spec,
                   ensemble, float(plant_spread))
+    custom_optimizer = optimizer is not None
     if optimizer is None:
-        schedule = optax.exponential_decay(learning_rate, transition_steps=50, decay_rate=0.5)
-        optimizer = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(schedule))
+        schedule = optax.exponential_decay(learning_rate, transition_steps=decay_steps,
+                                           decay_rate=decay_rate)
+        optimizer = optax.chain(optax.clip_by_global_norm(clip), optax.adam(schedule))
 
     ckpt = None
     if checkpoint_dir is not None:
@@ -282,7 +294,10 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
             environment=environment, params=params, objective=obj.name, risk=risk,
             ensemble=ensemble, plant_spread=float(plant_spread), key=jax.random.key_data(key)
             if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key,
-            holdout=holdout, screen=screen, candidates=candidates))
+            holdout=holdout, screen=screen, candidates=candidates, gradient=gradient,
+            spsa=(float(spsa_scale), int(spsa_directions)) if gradient == "spsa" else None,
+            optimizer="custom" if custom_optimizer else
+            (float(learning_rate), float(clip), int(decay_steps), float(decay_rate))))
     state = ckpt.load() if ckpt is not None else None
 
     # Stage 1: screening (or its saved result).
@@ -393,7 +408,9 @@ def random_search(plant: Plant, gains0: Gains, scenario: Scenario, *,
     evaluated on the same held-out keys as `tune` with ``key``.
     """
     params = _check_common(plant, gains0, scenario, controller, environment, params, ensemble,
-                           plant_spread, holdout, 0)
+                           plant_spread, holdout, 0, key)
+    if not isinstance(simulations, (int, np.integer)) or isinstance(simulations, bool) or simulations < 1:
+        raise ValueError(f"simulations must be an int >= 1, got {simulations!r}")
     obj = make_objective(objective, weights)
     risk_spec = parse_risk(risk)
     if key is None:

@@ -29,7 +29,7 @@ class TuneResult:
     holdout_after: dict[str, Any]
     simulations: int
     params: tuple[str, ...]
-    selected: tuple[str, int]
+    selected: tuple  # ("screened" | "refined", candidate, step) or ("random", index)
     screen_scores: np.ndarray
 
     def gains_dict(self) -> dict[str, list[float]]:

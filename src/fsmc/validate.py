@@ -6,8 +6,10 @@ concrete, i.e. outside `jax.jit`/`jax.vmap` tracing. Each error names the field 
 
 from __future__ import annotations
 
-import numpy as np
+import math
+
 import jax
+import numpy as np
 
 from fsmc.environment import Environment
 from fsmc.gains import Gains
@@ -82,6 +84,13 @@ def check_environment(env: Environment | None) -> None:
     if not isinstance(env, Environment):
         raise ValueError(f"environment must be a fsmc.Environment or None, got {type(env).__name__}")
     _check_record("Environment", env, ENV_RULES, Environment._shapes)
+    from fsmc.environment import MODES
+
+    if env.mode not in MODES:
+        raise ValueError(f"Environment.mode must be one of {MODES}, got {env.mode!r}")
+    w = env.width
+    if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w > 0):
+        raise ValueError(f"Environment.width must be a positive number, got {w!r}")
 
 
 def check_scenario(sc: Scenario, batch_ndim: int = 0) -> None:
@@ -123,19 +132,22 @@ def check_key(key) -> None:
         ok = shape == (2,) and np.asarray(key).dtype == np.uint32 if not isinstance(key, jax.core.Tracer) else shape == (2,)
     if not ok:
         raise ValueError(
-            f"key must be one PRNG key (jax.random.key(0)), got shape {shape}; "
-            "batch keys with jax.vmap or fsmc.sweep"
+            f"key must be one PRNG key (jax.random.key(0)), got {type(key).__name__} of shape "
+            f"{shape} and dtype {getattr(key, 'dtype', None)}"
+            + ("; batch keys with jax.vmap or fsmc.sweep" if len(shape) >= 1 else "")
         )
 
 
-def check_inputs(plant, gains, scenario, controller, environment=None, key=None) -> None:
-    """All checks of `fsmc.simulate`'s arguments (single sample, no batch axis)."""
+def check_inputs(plant, gains, scenario, controller, environment=None, key=None, *,
+                 gains_batch_ndim: int = 0) -> None:
+    """All checks of `fsmc.simulate`'s arguments (single sample; `fsmc.sweep` passes a gains
+    batch with ``gains_batch_ndim=1``)."""
     from fsmc.controller import Controller
 
     if not isinstance(controller, Controller):
         raise ValueError(f"controller must be a fsmc.Controller, got {type(controller).__name__}")
     check_plant(plant)
-    check_gains(gains)
+    check_gains(gains, batch_ndim=gains_batch_ndim)
     check_scenario(scenario)
     check_environment(environment)
     check_key(key)
