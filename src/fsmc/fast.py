@@ -104,10 +104,10 @@ def _mv_rows(matrix, v):
 
 
 def _quantise(x: jax.Array, quantum: jax.Array) -> jax.Array:
-    """`fsmc.sensor.quantise`'s value, ``x + (rounded - x)`` bit for bit."""
+    """`fsmc.sensor.quantise`: the value ``x + (rounded - x)``, straight-through gradient."""
     active = quantum > 0
     safe = jnp.where(active, quantum, 1.0)
-    return x + (jnp.where(active, safe * jnp.round(x / safe), x) - x)
+    return x + jax.lax.stop_gradient(jnp.where(active, safe * jnp.round(x / safe), x) - x)
 
 
 def _key_noise(plant: Plant, sensor_keys: jax.Array, k: jax.Array, dtype) -> jax.Array:
@@ -346,16 +346,16 @@ def sweep_metrics(plant: Plant, gains_batch: Gains, scenario: Scenario, keys: ja
 
 @functools.partial(jax.jit, static_argnames=("controller", "metrics", "mesh"))
 def sweep_chunk(gains, plant, scenario, keys, environment, controller, metrics, mesh=None):
-    """`sweep_metrics` with the arguments of `fsmc.sweep._chunk`; with a ``mesh`` the gain
-    sets are split over its first axis (`jax.shard_map`), each device scanning its own share
-    with no communication between devices."""
+    """`sweep_metrics` with the arguments of `fsmc.sweep._chunk`. With a ``mesh`` of several
+    devices the gain sets (a multiple of the mesh size, as `fsmc.sweep` pads them) are split
+    over its first axis with `jax.shard_map`: each device scans its own share, and nothing
+    passes between devices during the scan."""
     def run(g, p, s, k):
         return sweep_metrics(p, g, s, k, environment, controller, metrics)
 
     if mesh is None or mesh.size == 1:
         return run(gains, plant, scenario, keys)
-    spec = PartitionSpec(mesh.axis_names[0])
-    return jax.shard_map(run, mesh=mesh, in_specs=(spec, PartitionSpec(), PartitionSpec(),
-                                                    PartitionSpec()), out_specs=spec,
-                         check_vma=False)(
-        gains, plant, scenario, keys)
+    batch, rep = PartitionSpec(mesh.axis_names[0]), PartitionSpec()
+    sharded = jax.shard_map(run, mesh=mesh, in_specs=(batch, rep, rep, rep), out_specs=batch,
+                            check_vma=False)
+    return sharded(gains, plant, scenario, keys)

@@ -28,7 +28,7 @@ setting), and an unknown table or key, or a value of the wrong type or range, ra
     risk = "mean"              # "mean", "max", "cvar:ALPHA"
     ensemble = 8
     holdout = 16
-    steps = 60
+    steps = 150
     screen = 64
     candidates = 4
     gradient = "spsa"          # "pathwise" (autodiff) or "spsa"
@@ -91,7 +91,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, tuple, Any]]] = {
         "risk": ("mean", (str,), None),
         "ensemble": (8, (int,), lambda v: v >= 1),
         "holdout": (16, (int,), lambda v: v >= 1),
-        "steps": (60, (int,), lambda v: v >= 0),
+        "steps": (150, (int,), lambda v: v >= 0),
         "screen": (64, (int,), lambda v: v >= 1),
         "candidates": (4, (int,), lambda v: v >= 1),
         "gradient": ("spsa", (str,), None),
