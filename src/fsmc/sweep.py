@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from fsmc import fast
 from fsmc.controller import Controller
 from fsmc.environment import Environment
 from fsmc.evaluate import check_metrics, rollout_metrics
@@ -106,7 +107,9 @@ def sweep(plant: Plant, gains_batch: Gains, scenario: Scenario, *,
     Returns a dict metric name -> array (B, K); ``"rms_error"`` is always included, and
     ``"diverged"`` flags runs that left the finite region. The batch is processed in chunks
     of ``chunk_size`` gain sets (default: about 2048 rollouts per chunk), each sharded over
-    all devices.
+    all devices. Configurations that `fsmc.fast.supports` (no environment, a linear function
+    map, the ideal force sensor) run the per-leg loop of `fsmc.fast.sweep_metrics`; the rest
+    run `rollout_metrics` under `jax.vmap`. Both compute the same metrics.
 
     Example:
         >>> out = fsmc.sweep(plant, fsmc.batch_gains(C=[10., 30., 90.]), scenario,
@@ -125,7 +128,9 @@ def sweep(plant: Plant, gains_batch: Gains, scenario: Scenario, *,
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
     chunk_size = min(chunk_size, b)
     chunk_size = -(-chunk_size // n_dev) * n_dev  # a multiple of the device count
-    sharding = NamedSharding(_mesh(), PartitionSpec("batch"))
+    mesh = _mesh()
+    sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    use_fast = fast.supports(controller, environment, plant)
 
     from tqdm.auto import tqdm
 
@@ -134,7 +139,11 @@ def sweep(plant: Plant, gains_batch: Gains, scenario: Scenario, *,
     for start in tqdm(starts, desc="sweep", unit="chunk", disable=not progress or len(starts) < 2):
         idx = np.minimum(np.arange(start, start + chunk_size), b - 1)  # pad with the last set
         part = jax.tree_util.tree_map(lambda a: jax.device_put(a[idx], sharding), gains_batch)
-        out = _chunk(part, plant, scenario, keys, environment, controller, metrics)
+        if use_fast:
+            out = fast.sweep_chunk(part, plant, scenario, keys, environment, controller, metrics,
+                                   mesh=mesh)
+        else:
+            out = _chunk(part, plant, scenario, keys, environment, controller, metrics)
         valid = min(chunk_size, b - start)
         for m in metrics:
             results[m].append(_fetch(out[m])[:valid])
