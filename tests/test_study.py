@@ -1,6 +1,7 @@
 """Tuning studies (TOML), the sweep and tune jobs and their command line."""
 
 import json
+import os
 import subprocess
 import sys
 import tomllib
@@ -66,7 +67,8 @@ def test_bad_study_file_is_rejected(tmp_path):
         study.load(tmp_path / "missing.toml")
 
 
-def test_cli_rejects_bad_study_and_grid_before_running(tmp_path, capsys):
+def test_cli_rejects_bad_study_and_grid_before_running(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # `sweep` may extend it
     bad = tmp_path / "bad.toml"
     bad.write_text("[tune]\nstepz = 3\n")
     for argv, match in ((["tune", str(bad)], "unknown key tune.stepz"),

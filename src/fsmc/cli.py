@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 
 
@@ -44,6 +45,15 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
     return value
+
+
+def use_all_cpu_cores() -> None:
+    """Expose every CPU core as a JAX host device, so that `fsmc.sweep` shards its batch over
+    all of them (XLA runs one scan per device). Takes effect only before JAX's backends start,
+    and never overrides a device count the user set in ``XLA_FLAGS``."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags and (os.cpu_count() or 1) > 1:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count()}".strip()
 
 
 def _add_reproduce(subparsers) -> None:
@@ -144,6 +154,8 @@ def _add_sweep(subparsers) -> None:
     p.add_argument("--estimator", default="dob_function",
                    choices=("previous", "dob_function", "dob_robot", "none"))
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.epilog = ("The sweep shards its gain sets over every CPU core (one JAX host device per "
+                "core) unless XLA_FLAGS already sets a device count.")
     p.set_defaults(func=_run_sweep, parser=p)
 
 
@@ -152,6 +164,7 @@ def _run_sweep(args) -> int:
     from fsmc.controller import Controller
     from fsmc.scenario import paper_scenario
 
+    use_all_cpu_cores()  # before anything starts JAX's backends (paper_scenario does)
     try:
         grid = jobs.parse_grid(args.grid or ["C=3:300:12", "D=5:500:12"])
         paper_scenario(args.horizon)
