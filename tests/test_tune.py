@@ -322,3 +322,34 @@ def test_sweep_checks_the_function_map_and_environment_like_simulate():
                        (env.replace(mode="smooth", width=-1.0), "Environment.width")):
         with pytest.raises(ValueError, match=match):
             fsmc.sweep(PLANT, fsmc.batch_gains(C=[30.0]), SHORT, keys=keys, environment=bad)
+
+
+TUNE_2DEV = """
+import json, sys, jax
+jax.config.update("jax_enable_x64", True)
+import fsmc
+assert jax.device_count() == 2, jax.devices()
+r = fsmc.tune(fsmc.paper_plant(), fsmc.paper_gains(), fsmc.paper_scenario(horizon=0.02),
+              gradient="spsa", steps=4, screen=4, candidates=2, ensemble=2, holdout=2,
+              progress=False, key=jax.random.key(4), plant_spread=0.1)
+print(json.dumps({"C": [float(v) for v in r.gains.C], "history": r.history_candidates.tolist(),
+                  "holdout": r.holdout_after["rms_error"]}))
+"""
+
+
+def test_tune_on_two_host_devices_equals_one_device():
+    """Screening chunks, candidates and held-out keys are split over devices (float64)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", TUNE_2DEV], env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    two = json.loads(proc.stdout.strip().splitlines()[-1])
+    one = fsmc.tune(PLANT, GAINS, TINY_SC, gradient="spsa", **dict(TINY, steps=4))
+    np.testing.assert_allclose(two["C"], np.asarray(one.gains.C), rtol=1e-12)
+    np.testing.assert_allclose(two["history"], one.history_candidates, rtol=1e-12)
+    np.testing.assert_allclose(two["holdout"], one.holdout_after["rms_error"], rtol=1e-12)

@@ -109,6 +109,8 @@ def _add_tune(subparsers) -> None:
     p.add_argument("--seed", type=non_negative_int, default=None, metavar="INT",
                    help="study seed (overrides the study)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.epilog = ("Screening, refinement and held-out runs are split over every CPU core (one JAX "
+                "host device per core) unless XLA_FLAGS already sets a device count.")
     p.set_defaults(func=_run_tune, parser=p)
 
 
@@ -117,6 +119,7 @@ def _run_tune(args) -> int:
 
     from fsmc import jobs, study as fstudy
 
+    use_all_cpu_cores()  # before anything starts JAX's backends
     try:
         st = fstudy.load(args.study, steps=args.steps, horizon=args.horizon, seed=args.seed)
         st.scenario()  # the scenario's own checks (horizon vs dt) before any run

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from fsmc.checkpoint import Checkpointer, fingerprint
 from fsmc.controller import Controller
@@ -168,7 +169,7 @@ class Study:
     def holdout_report(self, x, keys) -> dict:
         """Mean metrics and the risk-reduced objective on held-out keys."""
         metrics = tuple(m for m in METRICS)
-        out, losses = self.report_fn(x, keys)
+        out, losses = self.report_fn(x, _shard(keys, len(keys)))
         report = {m: float(jnp.mean(out[m])) for m in metrics}
         report["objective"] = float(risk_reduce(losses, self.risk))
         report["objective_members"] = [float(v) for v in losses]
@@ -180,14 +181,25 @@ def snapshot_steps(steps: int) -> list[int]:
     return sorted({round(steps * f) for f in (0.25, 0.5, 0.75, 1.0)} - {0})
 
 
+def _shard(tree, n: int):
+    """``tree`` with every leaf of leading axis ``n`` split over all devices along that axis
+    (when ``n`` is a multiple of the device count; unchanged on one device)."""
+    n_dev = jax.device_count()
+    if n_dev == 1 or n % n_dev:
+        return tree
+    sharding = NamedSharding(Mesh(np.asarray(jax.devices()), ("batch",)), PartitionSpec("batch"))
+    return jax.tree_util.tree_map(
+        lambda a: jax.device_put(a, sharding) if np.ndim(a) >= 1 and np.shape(a)[0] == n else a, tree)
+
+
 def _chunked(fn, xs: np.ndarray, keys, chunk: int = 16) -> np.ndarray:
     """``fn`` over ``xs`` in chunks of one fixed size (the last padded), so that screening,
-    selection and random search share one compiled batch."""
+    selection and random search share one compiled batch; each chunk is split over devices."""
     out = []
     for i in range(0, len(xs), chunk):
         part = xs[i:i + chunk]
         pad = np.concatenate([part, np.repeat(part[-1:], chunk - len(part), axis=0)])
-        out.append(np.asarray(fn(jnp.asarray(pad), keys))[:len(part)])
+        out.append(np.asarray(fn(_shard(jnp.asarray(pad), chunk), keys))[:len(part)])
     return np.concatenate(out)
 
 
@@ -343,7 +355,7 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
 
     from tqdm.auto import tqdm
 
-    x, opt_state = state["x"], state["opt_state"]
+    x, opt_state = _shard((state["x"], state["opt_state"]), candidates)  # candidates over devices
     hist, xhist = list(state["history"]), list(state["x_history"])
     bar = tqdm(total=steps, initial=state["step"], desc="tune", unit="step", disable=not progress)
     for step in range(state["step"], steps):
