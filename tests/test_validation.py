@@ -99,3 +99,23 @@ def test_divergence_is_flagged_with_finite_output():
 
 def test_stable_run_is_not_flagged():
     assert not bool(sim().diverged)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(dis_hold_time=2.5e-4), "dis_hold_time"),   # 2.5 samples of 0.1 ms
+    (dict(amplitude=float("nan")), "amplitude"),
+    (dict(frequency=-1.0), "frequency"),
+    (dict(dis_std=float("inf")), "dis_std"),
+    (dict(horizon=True), "horizon"),
+])
+def test_paper_scenario_rejects_bad_settings_by_name(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        fsmc.paper_scenario(**{"horizon": 0.01, **kwargs})
+    assert fsmc.paper_scenario(0.01, dis_hold_time=3e-4).dis_hold == 3
+
+
+def test_bools_are_not_numbers():
+    with pytest.raises(ValueError, match="smoothing"):
+        fsmc.Controller(smoothing=True)
+    with pytest.raises(ValueError, match="segment"):
+        fsmc.evaluate(PLANT, GAINS, SC, segment=True)

@@ -56,7 +56,7 @@ class Controller:
             raise ValueError(f"Controller.ideal_sensor must be a bool, got {self.ideal_sensor!r}")
         for name in ("smoothing", "contact_threshold"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"Controller.{name} must be a finite number, got {v!r}")
         if not self.smoothing > 0:
             raise ValueError(f"Controller.smoothing must be positive, got {self.smoothing!r}")

@@ -138,7 +138,7 @@ def evaluate(plant: Plant, gains: Gains, scenario: Scenario, *,
     """
     metrics = check_metrics(metrics)
     check_inputs(plant, gains, scenario, controller, environment, key)
-    if segment is not None and (not isinstance(segment, int) or segment < 1):
+    if segment is not None and (not isinstance(segment, int) or isinstance(segment, bool) or segment < 1):
         raise ValueError(f"segment must be a positive int, got {segment!r}")
     if key is None:
         key = jax.random.key(0)

@@ -102,9 +102,6 @@ class FunctionMap:
     def _mat(self, like: jax.Array) -> jax.Array:
         return jnp.asarray(self.matrix, dtype=like.dtype)
 
-    def _inv(self, like: jax.Array) -> jax.Array:
-        return jnp.asarray(np.linalg.inv(np.asarray(self.matrix)), dtype=like.dtype)
-
     @functools.cached_property
     def _inv_matrix(self) -> tuple[tuple[float, ...], ...]:
         return tuple(tuple(float(x) for x in r) for r in np.linalg.inv(np.asarray(self.matrix)))

@@ -34,7 +34,9 @@ GRID_FIELDS = tuple(Gains._shapes)
 
 
 def _gains_json(gains) -> dict:
-    return {f: [float(v) for v in np.asarray(getattr(gains, f))] for f in gains._shapes}
+    from fsmc.tune_result import gains_dict
+
+    return gains_dict(gains)
 
 
 def _save(fig, path: Path, files: list) -> None:

@@ -85,8 +85,15 @@ def paper_scenario(horizon: float = 10.0, *, dt: float = 1e-4, amplitude: float 
         >>> sc = fsmc.paper_scenario(horizon=0.5)
     """
     for name, v in (("horizon", horizon), ("dt", dt), ("dis_hold_time", dis_hold_time)):
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ValueError(f"paper_scenario {name} must be a positive number, got {v!r}")
+    for name, v in (("amplitude", amplitude), ("frequency", frequency), ("dis_std", dis_std)):
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"paper_scenario {name} must be a finite number >= 0, got {v!r}")
+    hold_samples = dis_hold_time / dt
+    if abs(hold_samples - round(hold_samples)) > 1e-6 * max(1.0, hold_samples) or round(hold_samples) < 1:
+        raise ValueError(f"paper_scenario dis_hold_time={dis_hold_time!r} must be a whole number "
+                         f"(>= 1) of samples dt={dt!r}")
     n = int(round(horizon / dt))
     if n < 1:
         raise ValueError(f"paper_scenario horizon={horizon!r} is shorter than one sample dt={dt!r}")

@@ -290,7 +290,7 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
     risk_spec = parse_risk(risk)
     if key is None:
         key = jax.random.key(0)
-    train_stream, holdout_key, screen_seed = jax.random.split(key, 3)
+    train_stream, _, screen_seed = jax.random.split(key, 3)  # [1] seeds holdout_keys
     study = Study(plant, gains0, scenario, controller, environment, params, obj, risk_spec,
                   ensemble, float(plant_spread))
     custom_optimizer = optimizer is not None
@@ -394,8 +394,7 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
         gains=apply_params(gains0, params, x_best),
         history=np.min(np.asarray(hist), axis=1) if hist else np.zeros(0),
         history_candidates=np.asarray(hist).reshape(-1, candidates),
-        gains_history={p: np.exp(np.asarray(xhist)[:, :, i, :]) if p != "alpha"
-                       else 1 / (1 + np.exp(-np.asarray(xhist)[:, :, i, :]))
+        gains_history={p: np.asarray(from_unconstrained(p, jnp.asarray(np.asarray(xhist)[:, :, i, :])))
                        for i, p in enumerate(params)} if xhist else {},
         holdout_before=study.holdout_report(x0, hold_keys),
         holdout_after=study.holdout_report(x_best, hold_keys),
@@ -427,7 +426,7 @@ def random_search(plant: Plant, gains0: Gains, scenario: Scenario, *,
     risk_spec = parse_risk(risk)
     if key is None:
         key = jax.random.key(0)
-    train_stream, holdout_key, _ = jax.random.split(key, 3)
+    train_stream = jax.random.split(key, 3)[0]
     study = Study(plant, gains0, scenario, controller, environment, params, obj, risk_spec,
                   ensemble, float(plant_spread))
     n = max(1, simulations // ensemble)

@@ -33,4 +33,9 @@ class TuneResult:
     screen_scores: np.ndarray
 
     def gains_dict(self) -> dict[str, list[float]]:
-        return {f: [float(v) for v in np.asarray(getattr(self.gains, f))] for f in self.gains._shapes}
+        return gains_dict(self.gains)
+
+
+def gains_dict(gains: Gains) -> dict[str, list[float]]:
+    """Every field of ``gains`` as a list of floats (JSON-ready)."""
+    return {f: [float(v) for v in np.asarray(getattr(gains, f))] for f in gains._shapes}
