@@ -37,6 +37,7 @@ from jax.sharding import PartitionSpec
 
 from fsmc.controller import Controller
 from fsmc.environment import Environment
+from fsmc.function_map import matvec_rows
 from fsmc.gains import Gains
 from fsmc.plant import Plant
 from fsmc.scenario import Scenario
@@ -58,7 +59,7 @@ class _Triples:
         return tuple(fn(*a) for a in zip(*xs))
 
     def mv(self, matrix, v):
-        return tuple(_mv_rows(matrix, v))
+        return tuple(matvec_rows(matrix, v))
 
     def gains(self, a):  # (B, 3) -> three (B, 1)
         return tuple(a[:, i:i + 1] for i in range(3))
@@ -83,24 +84,6 @@ class _Triples:
 
     def last(self, t, shape):  # -> (B, K, 3)
         return jnp.stack([jnp.broadcast_to(v, shape) for v in t], axis=-1)
-
-
-def _mv_rows(matrix, v):
-    """``matrix @ v`` row by row with the operations of `fsmc.function_map._matvec`."""
-    rows = []
-    for row in matrix:
-        acc = None
-        for c, x in ((c, v[j]) for j, c in enumerate(row) if c != 0.0):
-            if acc is None:
-                acc = x if c == 1.0 else (-x if c == -1.0 else c * x)
-            elif c == 1.0:
-                acc = acc + x
-            elif c == -1.0:
-                acc = acc - x
-            else:
-                acc = acc + c * x
-        rows.append(acc)
-    return rows
 
 
 def _quantise(x: jax.Array, quantum: jax.Array) -> jax.Array:
@@ -182,7 +165,7 @@ def sweep_metrics(plant: Plant, gains_batch: Gains, scenario: Scenario, keys: ja
         expo = M(lambda al: (al - 1.0) / 2.0, G["alpha"])
 
     # --- shared per-sample signals ----------------------------------------------------------
-    rows = lambda m, a: _mv_rows(m, [a[:, i] for i in range(3)])  # (N, 3) -> three (N,)
+    rows = lambda m, a: matvec_rows(m, [a[:, i] for i in range(3)])  # (N, 3) -> three (N,)
     mat = ctrl.function_map.matrix
     xs = dict(k=jnp.arange(n, dtype=jnp.int32),
               phi_ref=L.signal(rows(mat, scenario.q_ref)),

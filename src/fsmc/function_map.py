@@ -36,18 +36,13 @@ def _check_rank(matrix: np.ndarray, what: str) -> None:
         )
 
 
-def _matvec(matrix: tuple[tuple[float, ...], ...], v: jax.Array) -> jax.Array:
-    """``matrix @ v`` for a constant matrix, as sums of v's entries scaled by Python floats.
-
-    The same products and sums as the dot, but elementwise: under `jax.vmap` a dot of a
-    (B, 3) batch with a 3x3 matrix is a small matmul that XLA:CPU runs several times slower
-    than the fused elementwise form (see the README, "Performance").
-    """
+def matvec_rows(matrix: tuple[tuple[float, ...], ...], entries) -> list:
+    """The rows of ``matrix @ v`` for a constant matrix, from the entries ``v[j]`` (arrays of
+    any shape): sums of entries scaled by Python floats, unit coefficients as plain additions."""
     rows = []
     for row in matrix:
         acc = None
-        for c, j in ((c, j) for j, c in enumerate(row) if c != 0.0):
-            x = v[..., j]
+        for c, x in ((c, entries[j]) for j, c in enumerate(row) if c != 0.0):
             if acc is None:
                 acc = x if c == 1.0 else (-x if c == -1.0 else c * x)
             elif c == 1.0:
@@ -57,7 +52,17 @@ def _matvec(matrix: tuple[tuple[float, ...], ...], v: jax.Array) -> jax.Array:
             else:
                 acc = acc + c * x
         rows.append(acc)
-    return jnp.stack(rows, axis=-1)
+    return rows
+
+
+def _matvec(matrix: tuple[tuple[float, ...], ...], v: jax.Array) -> jax.Array:
+    """``matrix @ v`` for a constant matrix, as sums of v's entries scaled by Python floats.
+
+    The same products and sums as the dot, but elementwise: under `jax.vmap` a dot of a
+    (B, 3) batch with a 3x3 matrix is a small matmul that XLA:CPU runs several times slower
+    than the fused elementwise form (see the README, "Performance").
+    """
+    return jnp.stack(matvec_rows(matrix, [v[..., j] for j in range(len(matrix[0]))]), axis=-1)
 
 
 @dataclasses.dataclass(frozen=True)
