@@ -1,4 +1,9 @@
-"""Shared builders for the tests: an exact plant and simple scenarios."""
+"""Shared builders for the tests: an exact plant, simple scenarios, a two-device run."""
+
+import json
+import os
+import subprocess
+import sys
 
 import jax.numpy as jnp
 import numpy as np
@@ -21,3 +26,13 @@ def hold_scenario(n, dt=1e-4, q0=(0.0, 0.0, 0.0), f_dis=None, **kw):
     z = np.zeros((n, 3))
     return fsmc.Scenario.from_arrays(dt, z, z, z, z if f_dis is None else f_dis,
                                      q0=jnp.asarray(q0), qd0=jnp.zeros(3), **kw)
+
+
+def run_on_two_host_devices(script: str, timeout: float = 300) -> dict:
+    """Run ``script`` in a fresh interpreter with two CPU host devices; the JSON object on its
+    last stdout line."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                          text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])

@@ -10,10 +10,6 @@
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +17,7 @@ import numpy as np
 import pytest
 
 import fsmc
+from helpers import run_on_two_host_devices
 from fsmc.evaluate import rollout_metrics
 
 N = 301  # not a square: the checkpointed scan has a remainder
@@ -116,12 +113,7 @@ print(json.dumps({"devices": jax.device_count(), "rms_error": out["rms_error"].t
 
 
 def test_sweep_on_two_host_devices_equals_one_device():
-    env = dict(os.environ, JAX_PLATFORMS="cpu",
-               XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    proc = subprocess.run([sys.executable, "-c", SWEEP_2DEV], env=env, capture_output=True,
-                          text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    got = run_on_two_host_devices(SWEEP_2DEV, timeout=120)
     assert got["devices"] == 2
     gains = fsmc.batch_gains(C=np.linspace(10.0, 70.0, 7), g=np.linspace(300.0, 900.0, 7))
     want = fsmc.sweep(fsmc.paper_plant(), gains, fsmc.paper_scenario(horizon=0.03),

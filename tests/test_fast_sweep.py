@@ -5,10 +5,6 @@ linear function map, held disturbances and a gain set that diverges."""
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -16,6 +12,7 @@ import numpy as np
 import pytest
 
 import fsmc
+from helpers import run_on_two_host_devices
 from fsmc import fast
 from fsmc.evaluate import METRICS, rollout_metrics
 
@@ -157,11 +154,6 @@ print(json.dumps(dict(devices=jax.device_count(),
 
 
 def test_sharded_chunk_on_two_host_devices():
-    env = dict(os.environ, JAX_PLATFORMS="cpu",
-               XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    proc = subprocess.run([sys.executable, "-c", _TWO_DEVICES], capture_output=True, text=True,
-                          env=env, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    r = run_on_two_host_devices(_TWO_DEVICES)
     assert r["devices"] == 2 and r["sharded"] == 2
     assert r["diverged"] and r["rel"] < 1e-10

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import fsmc
+from helpers import run_on_two_host_devices
 from fsmc import checkpoint, objectives
 
 tune_mod = importlib.import_module("fsmc.tune")  # the module; fsmc.tune is the function
@@ -339,16 +340,7 @@ print(json.dumps({"C": [float(v) for v in r.gains.C], "history": r.history_candi
 
 def test_tune_on_two_host_devices_equals_one_device():
     """Screening chunks, candidates and held-out keys are split over devices (float64)."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-c", TUNE_2DEV], env=env, capture_output=True,
-                          text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    two = json.loads(proc.stdout.strip().splitlines()[-1])
+    two = run_on_two_host_devices(TUNE_2DEV, timeout=600)
     one = fsmc.tune(PLANT, GAINS, TINY_SC, gradient="spsa", **dict(TINY, steps=4))
     np.testing.assert_allclose(two["C"], np.asarray(one.gains.C), rtol=1e-12)
     np.testing.assert_allclose(two["history"], one.history_candidates, rtol=1e-12)
