@@ -15,8 +15,16 @@ def test_tiny_benchmark_writes_table_json_and_figure(tmp_path):
     study = tmp_path / "tiny.toml"
     study.write_text(TINY)
     r = tuner_bench.run([str(study)], [120], 2, ["tuned", "random"], out=tmp_path / "out",
-                        progress=False)
+                        progress=False, holdout=3)
     assert len(r["runs"]) == 4 and all(x["simulations"] <= 120 for x in r["runs"])
+    assert all(len(x["objective_members"]) == 3 for x in r["runs"])
+    # the paired comparison: the mean over seeds of the per-key log differences
+    (pr,) = r["paired"]
+    assert pr["against"] == "random"
+    per_seed = [100 * np.mean(np.log(t["objective_members"]) - np.log(b["objective_members"]))
+                for t, b in zip(*[[x for x in r["runs"] if x["method"] == m] for m in ("tuned", "random")])]
+    np.testing.assert_allclose(pr["per_seed_percent"], per_seed)
+    assert pr["mean_percent"] == pytest.approx(np.mean(per_seed))
     rows = {x["method"]: x for x in r["rows"]}
     for m in ("tuned", "random"):
         errs = [x["rms_error"] for x in r["runs"] if x["method"] == m]
@@ -30,6 +38,7 @@ def test_tiny_benchmark_writes_table_json_and_figure(tmp_path):
 @pytest.mark.parametrize("argv, match", [
     (["--budgets", "0"], "--budgets"), (["--seeds", "0"], "--seeds"),
     (["--studies", "nope"], "unknown benchmark study 'nope'"), (["--methods", "sgd"], "--methods"),
+    (["--holdout", "0"], "--holdout"),
 ])
 def test_bad_options_are_refused(argv, match, capsys):
     with pytest.raises(SystemExit) as exc:

@@ -448,4 +448,6 @@ def add_parser(subparsers) -> None:
                    help=f"studies (default: {','.join(__import__('fsmc.app.tuner_bench', fromlist=['x']).STUDIES)})")
     t.add_argument("--methods", default="tuned,cmaes,tpe,random", metavar="LIST")
     t.add_argument("--highdim", action="store_true", help="add the 24-parameter contact study")
+    t.add_argument("--holdout", type=int, default=__import__('fsmc.app.tuner_bench', fromlist=['x']).HOLDOUT,
+                   metavar="N", help="held-out keys every method is scored on (default: %(default)s)")
     p.set_defaults(func=_run_bench, parser=p)

@@ -4,9 +4,13 @@ search at equal simulations, over several studies, budgets and seeds, in one run
 Every method runs the study's problem (its plant, sensor, mismatch, scenario, objective,
 ensemble and search box) within the same budget, seed by seed (``key =
 jax.random.key(seed)``: the same held-out keys for every method of a seed), and is scored on
-those held-out keys. Reported per study, budget and method: the mean held-out RMS error (and
-objective) over the seeds, their spread (max - min), the mean simulations spent and the mean
-wall time. Written to ``--out``: ``tuners.json`` (every run), ``tuners.md`` (the table) and
+those held-out keys: ``holdout`` of them (default 128, disjoint from training; more than the
+study's 16, because near the optimum the methods differ by tenths of a percent and 16 keys
+resolve only about half a percent per seed). Reported per study, budget and method: the mean
+held-out RMS error (and objective) over the seeds, their spread (max - min), the mean
+simulations spent and the mean wall time; and per study and budget the paired difference of
+`fsmc.tune` against the best baseline (mean over seeds of the per-key log objective
+difference, with two standard errors over the seeds). Written to ``--out``: ``tuners.json`` (every run), ``tuners.md`` (the table) and
 ``tuners_convergence.png`` (held-out error of each method's incumbent against simulations,
 mean over seeds, one panel per study, at the largest budget).
 
@@ -31,6 +35,7 @@ BENCH_DIR = Path(__file__).resolve().parents[1] / "studies" / "bench"
 STUDIES = ("paper", "q20_mm30_robot", "ideal_mm10", "q10_previous_mm30")
 HIGHDIM = ("contact24",)
 METHODS = ("tuned", "cmaes", "tpe", "random")
+HOLDOUT = 128
 
 
 def study_path(name: str):
@@ -47,11 +52,13 @@ def study_path(name: str):
     return p
 
 
-def run_one(st, method: str, budget: int, seed: int) -> dict:
+def run_one(st, method: str, budget: int, seed: int, holdout: int | None = None) -> dict:
     from fsmc.tuning.baselines import baseline
     from fsmc.tuning.search import holdout_curve, tune
 
     kw = dict(st.common_kwargs(), key=jax.random.key(seed))
+    if holdout is not None:
+        kw["holdout"] = holdout
     t0 = time.perf_counter()
     if method == "tuned":
         res = tune(**kw, simulations=budget, estimator=st.values["tune"]["estimator"], progress=False)
@@ -62,6 +69,7 @@ def run_one(st, method: str, budget: int, seed: int) -> dict:
     return dict(method=method, budget=budget, seed=seed, simulations=res.simulations,
                 wall_time_s=wall, rms_error=res.holdout_after["rms_error"],
                 objective=res.holdout_after["objective"], selected=list(res.selected),
+                objective_members=list(res.holdout_after["objective_members"]),
                 gains={p: [float(v) for v in np.asarray(getattr(res.gains, p))] for p in res.params},
                 curve=curve, warnings=list(res.warnings))
 
@@ -79,6 +87,30 @@ def summarise(runs: list[dict]) -> list[dict]:
                         mean_objective=float(np.mean(o)), spread_objective=float(np.ptp(o)),
                         mean_simulations=float(np.mean([r["simulations"] for r in rs])),
                         mean_wall_time_s=float(np.mean([r["wall_time_s"] for r in rs]))))
+    return out
+
+
+def paired(runs: list[dict], method: str = "tuned") -> list[dict]:
+    """Per study and budget: ``method`` against the baseline of lowest mean held-out
+    objective, as the mean over seeds of the mean per-key difference of the log objective on
+    the seed's held-out keys (in percent; negative: ``method`` better), with two standard
+    errors over the seeds."""
+    out = []
+    for (study, budget) in dict.fromkeys((r["study"], r["budget"]) for r in runs):
+        rs = [r for r in runs if r["study"] == study and r["budget"] == budget]
+        by = {}
+        for r in rs:
+            by.setdefault(r["method"], {})[r["seed"]] = np.log(np.asarray(r["objective_members"]))
+        others = [m for m in by if m != method]
+        if method not in by or not others:
+            continue
+        best = min(others, key=lambda m: np.mean([np.exp(v).mean() for v in by[m].values()]))
+        seeds = sorted(set(by[method]) & set(by[best]))
+        d = np.array([100 * np.mean(by[method][s] - by[best][s]) for s in seeds])
+        se = float(np.std(d, ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+        out.append(dict(study=study, budget=budget, method=method, against=best,
+                        mean_percent=float(np.mean(d)), two_se_percent=2 * se,
+                        per_seed_percent=[float(v) for v in d]))
     return out
 
 
@@ -141,7 +173,8 @@ def plot_convergence(runs: list[dict]):
     return fig
 
 
-def run(studies, budgets, seeds: int, methods, out=None, progress: bool = True) -> dict:
+def run(studies, budgets, seeds: int, methods, out=None, progress: bool = True,
+        holdout: int = HOLDOUT) -> dict:
     from fsmc.tuning import study as fstudy
     from fsmc.tuning.baselines import check_methods
 
@@ -156,7 +189,7 @@ def run(studies, budgets, seeds: int, methods, out=None, progress: bool = True) 
         for b in budgets:
             for seed in range(seeds):
                 for m in methods:
-                    r = run_one(st, m, b, seed)
+                    r = run_one(st, m, b, seed, holdout)
                     r["study"] = s
                     runs.append(r)
                     bar.update(1)
@@ -165,13 +198,22 @@ def run(studies, budgets, seeds: int, methods, out=None, progress: bool = True) 
     rows = summarise(runs)
     table = format_table(rows)
     reached = reach(runs) if {"tuned", "cmaes"} <= set(methods) else []
+    pairs = paired(runs)
+    if pairs:
+        table += ("\n\n| study | budget | tuned against the best baseline: held-out log objective "
+                  "difference, mean over seeds (+-2 se) | per seed |\n|---|---|---|---|\n")
+        table += "\n".join(f"| {r['study']} | {r['budget']} | {r['mean_percent']:+.2f} % vs "
+                            f"{r['against']} (+-{r['two_se_percent']:.2f} %) | "
+                            + ", ".join(f"{v:+.2f}" for v in r["per_seed_percent"]) + " |"
+                            for r in pairs)
     if reached:
         table += "\n\n| study | budget | simulations for tuned to reach CMA-ES's final objective |\n|---|---|---|\n"
         table += "\n".join(f"| {r['study']} | {r['budget']} | "
                             + (f"{r['simulations']} ({r['fraction']:.0%} of the budget)"
                                if r["simulations"] is not None else "not reached") + " |"
                             for r in reached)
-    result = dict(rows=rows, runs=runs, reach=reached, table=table, jax=jax.__version__,
+    result = dict(rows=rows, runs=runs, reach=reached, paired=pairs, holdout=holdout,
+                  table=table, jax=jax.__version__,
                   backend=jax.default_backend())
     if out is not None:
         from fsmc._files import OutputDir
@@ -200,6 +242,8 @@ def run_from_args(args) -> int:
         args.parser.error(f"--budgets must be positive integers separated by commas, got {args.budgets!r}")
     if args.seeds < 1:
         args.parser.error(f"--seeds must be >= 1, got {args.seeds}")
+    if args.holdout < 1:
+        args.parser.error(f"--holdout must be >= 1, got {args.holdout}")
     studies = names(args.studies) if args.studies else list(STUDIES)
     if args.highdim:
         studies += list(HIGHDIM)
@@ -210,7 +254,8 @@ def run_from_args(args) -> int:
     try:
         for s in studies:
             study_path(s)
-        result = run(studies, budgets, args.seeds, methods, out=args.out, progress=True)
+        result = run(studies, budgets, args.seeds, methods, out=args.out, progress=True,
+                     holdout=args.holdout)
     except ValueError as err:
         args.parser.error(str(err))
     print(json.dumps(result["rows"], indent=2) if args.json else result["table"])

@@ -3,8 +3,12 @@
 `ask` returns the generation's lambda points (one batched rollout evaluates them all);
 `tell` takes their losses. The state is a pytree of arrays and both functions are jitted,
 so the optimiser costs microseconds next to the rollouts. The search space is the unit
-cube [0, 1]^d: samples are mirrored back into the cube (a reflected sample is told as if it
-had been drawn there, which keeps the update consistent with the evaluated points).
+cube [0, 1]^d, handled by repair and penalty (Hansen 2016, appendix B): a sample outside is
+evaluated at its projection into the cube (`repair`) and told with its own coordinates and
+the loss plus ``BOUND_PENALTY`` times its squared distance to the cube. So the mean can settle
+on a face of the cube where the optimum lies there (high gains often are best up to the
+box's 10x limit); reflecting samples back into the cube, the earlier scheme, kept the mean
+about a step size inside.
 
 Standard parameters and update (Hansen, "The CMA Evolution Strategy: A Tutorial", 2016):
 weighted recombination of the best mu = lambda/2, cumulative step-size adaptation, rank-one
@@ -68,10 +72,20 @@ def init(mean, sigma, key, cov=None) -> CMAState:
     return CMAState(mean, jnp.float32(sigma), C, z, z, jnp.int32(0), key)
 
 
-def _mirror(x):
-    """Reflect into [0, 1] (periodic mirror, any distance)."""
-    y = jnp.mod(x, 2.0)
-    return jnp.where(y > 1.0, 2.0 - y, y)
+BOUND_PENALTY = 10.0  # loss units (log of the objective) per squared unit-box distance
+
+
+def repair(x) -> tuple[np.ndarray, np.ndarray]:
+    """Points ``x`` (lam, d) projected into [0, 1]^d, and the penalty (lam,) to add to their
+    losses when they are told (module docstring)."""
+    x = np.asarray(x, dtype=float)
+    xc = np.clip(x, 0.0, 1.0)
+    return xc, BOUND_PENALTY * np.sum((x - xc) ** 2, axis=-1)
+
+
+def answer(state: CMAState) -> np.ndarray:
+    """The distribution mean projected into the cube: the point a run reports."""
+    return np.clip(np.asarray(state.mean, dtype=float), 0.0, 1.0)
 
 
 def _sqrtm(C):
@@ -81,13 +95,13 @@ def _sqrtm(C):
 
 
 def ask(state: CMAState, p: CMAParams):
-    """(new state with advanced key, points (lam, d) in [0, 1]^d)."""
+    """(new state with advanced key, points (lam, d), not yet repaired into the box)."""
     key, sub = jax.random.split(state.key)
     d = state.mean.shape[0]
     z = jax.random.normal(sub, (p.lam, d), jnp.float32)
     B, D = _sqrtm(state.C)
     x = state.mean[None, :] + state.sigma * (z * D[None, :]) @ B.T
-    return state._replace(key=key), _mirror(x)
+    return state._replace(key=key), x
 
 
 def tell(state: CMAState, p: CMAParams, x, losses) -> CMAState:

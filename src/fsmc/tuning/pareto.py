@@ -125,18 +125,18 @@ def tune_pareto(plant, gains0, scenario, *, simulations: int = 16000, weightings
     bar = tqdm(total=simulations, desc="pareto", unit="sim", disable=not progress)
     while P.simulations + W * lam * E <= simulations:
         asked = [cj.ask_jit(s, p) for s in states]
-        X = np.concatenate([np.asarray(x) for _, x in asked])  # (W * lam, d)
+        X, pen = cj.repair(np.concatenate([np.asarray(x) for _, x in asked]))  # (W * lam, d)
         M = values(X, keys.next(E))  # (W * lam, E, 2)
         m = np.mean(M, axis=1).reshape(W, lam, 2)
         with np.errstate(invalid="ignore", divide="ignore"):
             L = np.log(m[..., 0] / err0 + weights[:, None] * m[..., 1] / eff0)
-        L = np.where(np.isfinite(L), L, np.inf)
+        L = np.where(np.isfinite(L), L, np.inf) + pen.reshape(W, lam)
         states = [cj.tell_jit(s, p, x, jnp.asarray(L[w], jnp.float32))
                   for w, ((s, x)) in enumerate(asked)]
         bar.n = P.simulations
         bar.refresh()
     bar.close()
-    U = np.stack([np.asarray(s.mean) for s in states] + [np.full(d, 0.5)])
+    U = np.stack([cj.answer(s) for s in states] + [np.full(d, 0.5)])
     P.objective = search.make_objective(error)
     reps = P.report(U, hold, holdout_plant)
     err = np.array([r[error] for r in reps[:-1]])

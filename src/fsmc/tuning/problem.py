@@ -174,8 +174,7 @@ class Problem:
         """d loss / d member value (..., E): 1 / (E mean) for the mean; the members the risk
         measure picks for max and CVaR."""
         v = jnp.asarray(values)
-        w = jax.vmap(jax.grad(lambda r: jnp.log(risk_reduce(r, self.risk))))(v.reshape(-1, v.shape[-1]))
-        return np.asarray(w).reshape(v.shape)
+        return np.asarray(_loss_weights_fn(self.risk)(v.reshape(-1, v.shape[-1]))).reshape(v.shape)
 
     # ------------------------------------------------------------ counted evaluations
     def _pad(self, U, multiple=8):
@@ -259,6 +258,14 @@ class Problem:
 
 
 _JITTED: dict = {}
+
+
+def _loss_weights_fn(risk):
+    """d log(risk) / d member value, per row: compiled once per risk measure."""
+    key = ("loss_weights", risk)
+    if key not in _JITTED:
+        _JITTED[key] = jax.jit(jax.vmap(jax.grad(lambda r: jnp.log(risk_reduce(r, risk)))))
+    return _JITTED[key]
 
 
 def _build(kind, params, controller, objective, risk, spread, constraints=()):

@@ -6,7 +6,11 @@ leg-first rollout at a time:
 1. **Global**: CMA-ES written in JAX (`fsmc.tuning.cmaes`) over the unit box of the search
    space (0.1x-10x of the start gains, log scale; `fsmc.tuning.space`), population
    ``4 + 3 ln d`` rounded up to a multiple of 4, each generation one rollout of the
-   population against a fresh half ensemble (common random numbers within a generation).
+   population against a fresh ensemble (common random numbers within a generation): a
+   quarter of ``ensemble`` for the first 25 generations (within a third of the budget),
+   half until half the budget is spent, all of it after (`fsmc.tuning.stages.global_members`).
+   Samples outside the box are evaluated at their projection and told with a penalty, so
+   an optimum on the box's edge is reached (`fsmc.tuning.cmaes`).
    A space with per-coordinate gains is searched here with every gain shared (the gradient
    stage then moves each coordinate). Restarts with a doubled population (IPOP) from a
    random point when the step size collapses or the median stalls.
@@ -64,7 +68,7 @@ DEFAULTS = dict(params=("C", "D", "g", "g_v"), objective="rms_error", risk="mean
                 checkpoint_every=20)
 
 from fsmc.tuning.stages import (SELECT_SHARE, SIGMA0, _Keys, _Trace,  # noqa: F401
-                                _search)
+                                _search, global_members)
 
 
 # ---------------------------------------------------------------- input checks
@@ -123,7 +127,7 @@ def min_simulations(n_params: int, ensemble: int) -> int:
     """The smallest budget `tune` accepts: one generation of the global stage, plus the
     selection's share."""
     lam = int(4 * math.ceil((4 + 3 * math.log(max(n_params, 1))) / 4))
-    e_g = max(2, ensemble // 2) if ensemble > 1 else 1
+    e_g = global_members(ensemble, 0, 0, 1)
     return math.ceil(lam * e_g / (1 - SELECT_SHARE)) + 1
 
 

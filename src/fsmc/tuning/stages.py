@@ -26,6 +26,8 @@ TRUST_STREAK = 3
 MONITOR_MEMBERS = 2
 BACKTRACK_TOL = 0.05
 MARGIN = 2.0
+EXPLORE_GENERATIONS = 25
+EXPLORE_SHARE = 1 / 3
 
 
 
@@ -40,6 +42,23 @@ class _Keys:
         return member_keys(self.stream, self.i, size)
 
 
+def global_members(E: int, generations: int, spent: int, budget: int) -> int:
+    """Members per CMA-ES generation: a quarter of the ensemble for the first
+    ``EXPLORE_GENERATIONS`` generations (within the first third of the budget: the search
+    still moves far, and more generations beat less noise there), half of it until half the
+    budget is spent, the whole ensemble after (near the optimum the ranking is decided by
+    noise; README "Tuning" has the measurements)."""
+    if E <= 1:
+        return 1
+    if generations < EXPLORE_GENERATIONS and spent < EXPLORE_SHARE * budget:
+        f = 0.25
+    elif spent < 0.5 * budget:
+        f = 0.5
+    else:
+        f = 1.0
+    return max(2, int(round(f * E)))
+
+
 class _CMA:
     """One CMA-ES run and its history (points in the tuned space via ``expand``)."""
 
@@ -51,10 +70,10 @@ class _CMA:
 
     def generation(self, P, keys, E):
         self.state, x = cj.ask_jit(self.state, self.p)
-        x = np.asarray(x)
-        L = P.loss(self.expand(x), keys.next(E))
-        self.state = cj.tell_jit(self.state, self.p, jnp.asarray(x), jnp.asarray(L, jnp.float32))
-        self.U.append(x), self.L.append(L)
+        xc, pen = cj.repair(x)
+        L = P.loss(self.expand(xc), keys.next(E))
+        self.state = cj.tell_jit(self.state, self.p, x, jnp.asarray(L + pen, jnp.float32))
+        self.U.append(xc), self.L.append(L)
         self.means.append(np.asarray(self.state.mean))
         fin = L[np.isfinite(L)]
         self.medians.append(float(np.median(fin)) if len(fin) else np.inf)
@@ -69,11 +88,11 @@ class _CMA:
         return None
 
     def mean(self):
-        return self.expand(np.asarray(self.state.mean)[None])[0]
+        return self.expand(cj.answer(self.state)[None])[0]
 
     def average(self):
         k = max(1, len(self.means) // 4)
-        return self.expand(np.mean(self.means[-k:], axis=0)[None])[0]
+        return self.expand(np.clip(np.mean(self.means[-k:], axis=0), 0.0, 1.0)[None])[0]
 
 
 class _Trace:
@@ -110,9 +129,12 @@ def _search(P: Problem, keys: _Keys, simulations: int, estimator: str, steps: in
     probe_points = 4 if space.d > 8 else 2
     E = P.ensemble
     lam = int(4 * math.ceil((4 + 3 * math.log(max(dg, 1))) / 4))
-    # each generation on half the ensemble (measured better than the whole one: README)
-    E_g = max(2, E // 2) if E > 1 else 1
     stop = simulations - int(SELECT_SHARE * simulations)
+
+    def members():  # this generation's ensemble (`global_members`)
+        return global_members(E, sum(len(r.medians) for r in runs), P.simulations, simulations)
+
+    E_g = global_members(E, 0, 0, simulations)  # the first generation's
     stages: list[dict] = []
     ckey = lambda i: jax.random.fold_in(jax.random.key(seed), i)
     runs = [_CMA(dg, lam, np.full(dg, 0.5), SIGMA0, ckey(0), expand)]
@@ -129,8 +151,8 @@ def _search(P: Problem, keys: _Keys, simulations: int, estimator: str, steps: in
     while True:
         run = runs[-1]
         target = min(next_probe, stop) if use_grad else stop
-        while P.simulations + run.p.lam * E_g <= target:
-            L = run.generation(P, keys, E_g)
+        while P.simulations + run.p.lam * members() <= target:
+            L = run.generation(P, keys, members())
             trace.add(L, run.mean())
             why = run.stalled()
             if why and P.simulations < stop - 0.25 * simulations:
@@ -221,8 +243,8 @@ def _search(P: Problem, keys: _Keys, simulations: int, estimator: str, steps: in
 
     if len(runs) == 1 and not grad_iters:  # nothing to select between: CMA-ES spends it all
         run = runs[-1]
-        while P.simulations + run.p.lam * E_g <= simulations:
-            trace.add(run.generation(P, keys, E_g), run.mean())
+        while P.simulations + run.p.lam * members() <= simulations:
+            trace.add(run.generation(P, keys, members()), run.mean())
         stages.append(dict(stage="cma", simulations=P.simulations, generations=len(run.medians)))
     last = runs[-1]
     if last.medians:
@@ -243,11 +265,10 @@ def _search(P: Problem, keys: _Keys, simulations: int, estimator: str, steps: in
     E_s = min(SELECT_MEMBERS, (simulations - P.simulations) // max(len(U), 1))
     if len(U) > 1 and E_s >= 2:
         M = P.values(U, keys.next(E_s))
+        i0 = names.index(pref)
         with np.errstate(divide="ignore", invalid="ignore"):
             logm = np.log(M) + P.penalty(U)[:, None]
-        i0 = names.index(pref)
-        diff = logm - logm[i0]
-        with np.errstate(invalid="ignore"):
+            diff = logm - logm[i0]
             mu = np.mean(diff, axis=1)
             se = np.std(diff, axis=1, ddof=1) / np.sqrt(E_s) + 1e-12
         score = np.where(np.isfinite(mu), mu + MARGIN * se, np.inf)
