@@ -118,7 +118,8 @@ def _mutate(arrays, m):
     if op == "dtype":
         old = a[name]
         try:
-            new = old.astype(m[2])
+            with np.errstate(invalid="ignore", over="ignore"):  # the fuzzer casts inf/nan on purpose
+                new = old.astype(m[2])
         except (ValueError, OverflowError):
             return None, False
         if new.dtype == old.dtype:

@@ -166,6 +166,11 @@ def test_resume_after_interruption_equals_uninterrupted(tmp_path, monkeypatch):
     # other settings on the same checkpoint are refused; a damaged file is refused and kept
     with pytest.raises(ValueError, match="different run"):
         fsmc.tune(PLANT, GAINS, SC, checkpoint_dir=tmp_path, **dict(kw, estimator="spsa"))
+    # so is a checkpoint of another fsmc version (its tuner may ask for other evaluations)
+    monkeypatch.setattr(fsmc, "__version__", fsmc.__version__ + ".other")
+    with pytest.raises(ValueError, match="different run"):
+        fsmc.tune(PLANT, GAINS, SC, checkpoint_dir=tmp_path, **kw)
+    monkeypatch.undo()
     (tmp_path / checkpoint.FILE).write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="corrupt"):
         fsmc.tune(PLANT, GAINS, SC, checkpoint_dir=tmp_path, **kw)

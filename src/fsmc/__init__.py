@@ -34,7 +34,7 @@ from fsmc.tuning.pareto import ParetoFront, tune_pareto
 from fsmc.tuning.result import TuneResult, load_gains, load_result, save_gains
 from fsmc.tuning.identify import Identification, identify
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 # Short names of the modules with heavier imports (matplotlib, ipywidgets), loaded on first
 # use: `from fsmc import study` is `fsmc.tuning.study`, and so on.

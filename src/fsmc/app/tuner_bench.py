@@ -36,6 +36,7 @@ STUDIES = ("paper", "q20_mm30_robot", "ideal_mm10", "q10_previous_mm30")
 HIGHDIM = ("contact24",)
 METHODS = ("tuned", "cmaes", "tpe", "random")
 HOLDOUT = 128
+CURVE_POINTS = 16  # incumbents scored along each run (the convergence figure, the reach table)
 
 
 def study_path(name: str):
@@ -65,7 +66,7 @@ def run_one(st, method: str, budget: int, seed: int, holdout: int | None = None)
     else:
         res = baseline(method, **kw, simulations=budget, seed=seed)
     wall = time.perf_counter() - t0
-    curve = holdout_curve(res, **kw)
+    curve = holdout_curve(res, **kw, points=CURVE_POINTS)
     return dict(method=method, budget=budget, seed=seed, simulations=res.simulations,
                 wall_time_s=wall, rms_error=res.holdout_after["rms_error"],
                 objective=res.holdout_after["objective"], selected=list(res.selected),

@@ -132,10 +132,15 @@ def min_simulations(n_params: int, ensemble: int) -> int:
 
 
 def _fingerprint(P: Problem, key, **settings) -> str:
+    """The run's identity for its checkpoint: its inputs, settings and the fsmc version (a
+    checkpoint replays the evaluations the tuner asked for, so another version's is refused)."""
+    import fsmc
+
     return fingerprint(
-        plant=P.plant, gains0=P.space.gains0, scenario=P.scenario, controller=repr(P.controller),
-        environment=P.environment, params=P.space.params, objective=P.objective.name,
-        risk=P.risk, plant_spread=P.plant_spread, key=jax.random.key_data(key), **settings)
+        version=fsmc.__version__, plant=P.plant, gains0=P.space.gains0, scenario=P.scenario,
+        controller=repr(P.controller), environment=P.environment, params=P.space.params,
+        objective=P.objective.name, risk=P.risk, plant_spread=P.plant_spread,
+        key=jax.random.key_data(key), **settings)
 
 
 def _result(P, x_best, gains0_point, selected, trace, hold, holdout_plant, stages, warn_list):
