@@ -155,7 +155,15 @@ def test_function_map_names_the_matrix(value):
     except ValueError as err:
         assert "matrix" in str(err) or "FunctionMap" in str(err), str(err)
         return
+    assert not np.iscomplexobj(np.asarray(value)), "a complex matrix was accepted"
     assert np.linalg.matrix_rank(np.asarray(value, float)) == 3
+
+
+def test_a_complex_function_map_is_refused_not_truncated():
+    with pytest.raises(ValueError, match="must be real"):
+        fsmc.FunctionMap.linear(np.eye(3) * (1 + 1j))
+    with pytest.raises(ValueError, match="must be real"):
+        fsmc.FunctionMap(matrix=((1j, 0, 0), (0, 1, 0), (0, 0, 1)))
 
 
 PLANT, GAINS, SC = fsmc.paper_plant(), fsmc.paper_gains(), fsmc.paper_scenario(horizon=0.003)

@@ -31,6 +31,21 @@ from fsmc.model.triples import join, split
 EQ26 = ((1.0, 1.0, 1.0), (1.0, -1.0, 0.0), (1.0, 0.0, -1.0))
 
 
+def _real_matrix(matrix) -> np.ndarray:
+    """``matrix`` as a float array; complex entries are refused by name (cast to float, a
+    complex matrix would silently drop its imaginary part)."""
+    try:
+        raw = np.asarray(matrix)
+        if np.iscomplexobj(raw):
+            raise ValueError(f"FunctionMap matrix must be real, got complex entries {matrix!r}")
+        m = raw.astype(float)
+    except (TypeError, ValueError) as err:
+        if "must be real" in str(err):
+            raise
+        raise ValueError(f"FunctionMap matrix must be a (3, 3) array of numbers, got {matrix!r}") from None
+    return m
+
+
 def _check_rank(matrix: np.ndarray, what: str) -> None:
     n = matrix.shape[0]
     if not np.all(np.isfinite(matrix)):
@@ -97,7 +112,7 @@ class FunctionMap:
         if (self.matrix is None) == (self.phi_fn is None):
             raise ValueError("FunctionMap needs exactly one of matrix or phi_fn")
         if self.matrix is not None:
-            m = np.asarray(self.matrix, dtype=float)
+            m = _real_matrix(self.matrix)
             if m.shape != (3, 3):
                 raise ValueError(f"FunctionMap matrix must have shape (3, 3), got {m.shape}")
             _check_rank(m, "FunctionMap matrix")
@@ -108,10 +123,7 @@ class FunctionMap:
     @classmethod
     def linear(cls, matrix=EQ26) -> "FunctionMap":
         """A constant map ``phi = matrix @ q``; rejects a rank-deficient matrix."""
-        try:
-            m = np.asarray(matrix, dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError(f"FunctionMap matrix must be a (3, 3) array of numbers, got {matrix!r}") from None
+        m = _real_matrix(matrix)
         if m.shape != (3, 3):
             raise ValueError(f"FunctionMap matrix must have shape (3, 3), got {m.shape}")
         return cls(matrix=tuple(tuple(r) for r in m))
