@@ -9,10 +9,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # (notebook kernels, CLI runs): identical programs compile once per machine.
 _CACHE = Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax-compilation"
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
-# Only programs that take a second or more to compile are written: serialising an executable
-# (jax 0.10's `executable.serialize()`) crashed a test worker once in a full run, and the many
-# tiny programs gain little from the cache.
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 import jax  # noqa: E402
