@@ -5,12 +5,9 @@ from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-# One persistent compilation cache for the suite, its xdist workers and its subprocesses
-# (notebook kernels, CLI runs): identical programs compile once per machine.
-_CACHE = Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax-compilation"
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+# No persistent compilation cache: with jaxlib 0.10.2 its executable (de)serialisation crashed
+# xdist workers (segmentation faults in executable.serialize() and in reading an entry) in
+# three full runs; every process compiles for itself.
 
 import jax  # noqa: E402
 

@@ -73,14 +73,7 @@ TINY = dict(
 
 
 def test_quick_path_tiny(tmp_path):
-    # Without the persistent compilation cache: in two full-suite runs jaxlib 0.10.2 crashed
-    # (a segmentation fault in executable.serialize()) writing one of this benchmark's
-    # executables to the shared cache. The benchmark itself runs without that cache.
-    jax.config.update("jax_enable_compilation_cache", False)
-    try:
-        r = bench.run_benchmarks(TINY, out=str(tmp_path))
-    finally:
-        jax.config.update("jax_enable_compilation_cache", True)
+    r = bench.run_benchmarks(TINY, out=str(tmp_path))
     f = r["forward"]
     assert f["jax_config_steps_per_s"] > 0 and f["numpy_config_steps_per_s"] > 0
     assert f["numpy_agreement_rms_error"] < 1e-10  # float64 in the test suite
