@@ -194,29 +194,35 @@ class Problem:
         """(B,) training loss (with the constraints' penalty); counted B x E."""
         return self.loss_of(self.values(U, keys)) + self.penalty(U)
 
+    def _chunks(self, kind, U):
+        """``kind`` (a per-row analysis, not a rollout) over U in chunks of ``ANALYSIS_CHUNK``
+        rows: one compiled shape whatever the batch (each compile takes seconds)."""
+        U = np.asarray(U, dtype=self.dtype)
+        fn, B = self._shared(kind), len(U)
+        Up, _ = self._pad(U, ANALYSIS_CHUNK)
+        parts = [fn(Up[i:i + ANALYSIS_CHUNK]) for i in range(0, len(Up), ANALYSIS_CHUNK)]
+        return jax.tree_util.tree_map(lambda *a: np.concatenate([np.asarray(x) for x in a])[:B],
+                                      *parts)
+
     def penalty(self, U) -> np.ndarray:
         """(B,) the constraints' penalty (`fsmc.tuning.constraints`; 0 without); not counted."""
-        if not self.constraints:
-            return np.zeros(len(U))
-        Up, B = self._pad(U)
-        return np.asarray(self._shared("penalty")(Up))[:B]
+        return self.penalty_and_grad(U)[0]
 
     def penalty_and_grad(self, U) -> tuple[np.ndarray, np.ndarray]:
         """(B,) penalty and (B, d) its gradient wrt u."""
-        U = np.asarray(U, dtype=self.dtype)
+        U = np.atleast_2d(np.asarray(U, dtype=self.dtype))
         if not self.constraints:
             return np.zeros(len(U)), np.zeros(U.shape)
-        v, g = self._shared("penalty_grad")(U)
-        g = np.asarray(g)
-        return np.asarray(v), np.where(np.isfinite(g), g, 0.0)
+        v, g = self._chunks("penalty_grad", U)
+        return v, np.where(np.isfinite(g), g, 0.0)
 
     def criteria(self, U) -> list[dict]:
         """The constrained criteria of each row of U (empty dicts without constraints)."""
+        U = np.atleast_2d(U)
         if not self.constraints:
             return [{} for _ in range(len(U))]
-        Up, B = self._pad(np.atleast_2d(U))
-        out = self._shared("criteria")(Up)
-        return [{k: float(np.asarray(v)[b]) for k, v in out.items()} for b in range(B)]
+        out = self._chunks("criteria", U)
+        return [{k: float(v[b]) for k, v in out.items()} for b in range(len(U))]
 
     def paired(self, U, keys) -> np.ndarray:
         """(M,) objective of row m under keys[m]; counted M."""
@@ -258,6 +264,7 @@ class Problem:
 
 
 _JITTED: dict = {}
+ANALYSIS_CHUNK = 8
 
 
 def _loss_weights_fn(risk):
@@ -304,15 +311,13 @@ def _build(kind, params, controller, objective, risk, spread, constraints=()):
             return f(u), jax.jacfwd(f)(u)  # (E,), (E, d): forward mode, d tangents
 
         return jax.jit(jax.vmap(one, in_axes=(0, None, None)))
-    if kind in ("penalty", "penalty_grad", "criteria"):
+    if kind in ("penalty_grad", "criteria"):
         from fsmc.tuning import constraints as cons
 
         def pen(u, dyn):
             plant, g0, sc, env = dyn
             return cons.penalty(plant, space_of(g0).gains(u, g0), controller, sc, constraints)
 
-        if kind == "penalty":
-            return jax.jit(jax.vmap(pen, in_axes=(0, None)))
         if kind == "penalty_grad":
             return jax.jit(jax.vmap(jax.value_and_grad(pen), in_axes=(0, None)))
 
