@@ -120,3 +120,15 @@ def test_sweep_on_two_host_devices_equals_one_device():
                       keys=jax.random.split(jax.random.key(5), 2), progress=False)
     assert jax.device_count() == 1
     np.testing.assert_allclose(np.asarray(got["rms_error"]), want["rms_error"], rtol=1e-12)
+
+
+def test_use_all_cpu_cores_sets_one_intra_op_thread_unless_the_user_chose(monkeypatch):
+    from fsmc import devices
+
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=3")
+    monkeypatch.delenv("NPROC", raising=False)
+    assert fsmc.use_all_cpu_cores() == 3
+    assert devices.os.environ["NPROC"] == "1"
+    monkeypatch.setenv("NPROC", "4")
+    fsmc.use_all_cpu_cores()
+    assert devices.os.environ["NPROC"] == "4"
