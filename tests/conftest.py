@@ -8,8 +8,8 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # One XLA intra-op thread per process (the CPU client reads NPROC when it starts). jaxlib
 # 0.10.2's batched LAPACK kernels fan a batch out over that pool and wait on it; when every
 # pool thread is such a waiter (two concurrent batched solves on a 2-core machine) the program
-# never finishes: measured, 5 of 12 runs of a vmapped constraint gradient hung with 2 threads,
-# 0 of 10 with NPROC=1 (README "Known issues"). The suite already runs one process per core.
+# never finishes: measured, 10 of 19 runs of a vmapped constraint gradient hung with 2 threads,
+# 0 of 11 with NPROC=1 (README "Known issues"). The suite already runs one process per core.
 os.environ.setdefault("NPROC", "1")
 
 # No persistent compilation cache: with jaxlib 0.10.2 its executable (de)serialisation crashed
