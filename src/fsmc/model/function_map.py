@@ -36,13 +36,11 @@ def _real_matrix(matrix) -> np.ndarray:
     complex matrix would silently drop its imaginary part)."""
     try:
         raw = np.asarray(matrix)
-        if np.iscomplexobj(raw):
-            raise ValueError(f"FunctionMap matrix must be real, got complex entries {matrix!r}")
-        m = raw.astype(float)
-    except (TypeError, ValueError) as err:
-        if "must be real" in str(err):
-            raise
+        m = None if np.iscomplexobj(raw) else raw.astype(float)
+    except (TypeError, ValueError):
         raise ValueError(f"FunctionMap matrix must be a (3, 3) array of numbers, got {matrix!r}") from None
+    if m is None:
+        raise ValueError(f"FunctionMap matrix must be real, got complex entries {matrix!r}")
     return m
 
 

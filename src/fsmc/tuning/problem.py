@@ -197,20 +197,22 @@ class Problem:
     def _chunks(self, kind, U):
         """``kind`` (a per-row analysis, not a rollout) over U in chunks of ``ANALYSIS_CHUNK``
         rows: one compiled shape whatever the batch (each compile takes seconds)."""
-        U = np.asarray(U, dtype=self.dtype)
-        fn, B = self._shared(kind), len(U)
-        Up, _ = self._pad(U, ANALYSIS_CHUNK)
+        fn = self._shared(kind)
+        Up, B = self._pad(U, ANALYSIS_CHUNK)
         parts = [fn(Up[i:i + ANALYSIS_CHUNK]) for i in range(0, len(Up), ANALYSIS_CHUNK)]
         return jax.tree_util.tree_map(lambda *a: np.concatenate([np.asarray(x) for x in a])[:B],
                                       *parts)
 
     def penalty(self, U) -> np.ndarray:
         """(B,) the constraints' penalty (`fsmc.tuning.constraints`; 0 without); not counted."""
-        return self.penalty_and_grad(U)[0]
+        U = np.atleast_2d(U)
+        if not self.constraints:
+            return np.zeros(len(U))
+        return self._chunks("penalty", U)
 
     def penalty_and_grad(self, U) -> tuple[np.ndarray, np.ndarray]:
         """(B,) penalty and (B, d) its gradient wrt u."""
-        U = np.atleast_2d(np.asarray(U, dtype=self.dtype))
+        U = np.atleast_2d(U)
         if not self.constraints:
             return np.zeros(len(U)), np.zeros(U.shape)
         v, g = self._chunks("penalty_grad", U)
@@ -311,13 +313,15 @@ def _build(kind, params, controller, objective, risk, spread, constraints=()):
             return f(u), jax.jacfwd(f)(u)  # (E,), (E, d): forward mode, d tangents
 
         return jax.jit(jax.vmap(one, in_axes=(0, None, None)))
-    if kind in ("penalty_grad", "criteria"):
+    if kind in ("penalty", "penalty_grad", "criteria"):
         from fsmc.tuning import constraints as cons
 
         def pen(u, dyn):
             plant, g0, sc, env = dyn
             return cons.penalty(plant, space_of(g0).gains(u, g0), controller, sc, constraints)
 
+        if kind == "penalty":
+            return jax.jit(jax.vmap(pen, in_axes=(0, None)))
         if kind == "penalty_grad":
             return jax.jit(jax.vmap(jax.value_and_grad(pen), in_axes=(0, None)))
 
