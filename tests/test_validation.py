@@ -44,7 +44,7 @@ def test_nan_rejected_by_name():
 
 
 def test_wrong_shapes():
-    with pytest.raises(ValueError, match=r"Gains\.C must have shape \(3,\), got \(2,\)"):
+    with pytest.raises(ValueError, match=r"Gains\.C has 2 entries but the plant has n = 3 axes"):
         sim(gains=GAINS.replace(C=jnp.ones(2)))
     with pytest.raises(ValueError, match=r"Gains\.C must have shape .*got \(4, 3\).*vmap"):
         sim(gains=GAINS.replace(C=jnp.ones((4, 3))))
@@ -54,6 +54,31 @@ def test_wrong_shapes():
         sim(sc=SC.replace(qd_ref=jnp.zeros((100, 2))))
     with pytest.raises(ValueError, match=r"key must be one PRNG key"):
         sim(key=jax.random.split(jax.random.key(0), 4))
+
+
+def test_sizes_that_differ_from_the_plant_are_refused_naming_both():
+    """A (4, 4) map, (N, 5) signals, (2,) gains or a (2,) environment with a three-axis plant."""
+    with pytest.raises(ValueError, match=r"function map is \(4, 4\) but the plant has n = 3 axes"):
+        sim(controller=fsmc.Controller(function_map=fsmc.FunctionMap.linear(np.eye(4))))
+    five = jnp.zeros((100, 5))
+    with pytest.raises(ValueError, match=r"Scenario\.q_ref must have shape \(N, 3\) .*n = 3 "
+                                         r"axes\), got \(100, 5\)"):
+        sim(sc=fsmc.Scenario.from_arrays(1e-4, five, five, five, five))
+    with pytest.raises(ValueError, match=r"Gains\.C has 2 entries but the plant has n = 3 axes"):
+        sim(gains=fsmc.Gains.create(2))
+    with pytest.raises(ValueError, match=r"Environment\.position has 2 entries but the plant has "
+                                         r"n = 3 axes"):
+        fsmc.simulate(PLANT, GAINS, SC, environment=fsmc.Environment.create([0.0, 1.0], 1e6, 0.0))
+    # and the other way round: the paper's default map needs three axes
+    plant2 = fsmc.Plant.create(mass=[1.0, 2.0], force_limit=10.0)
+    sc2 = fsmc.Scenario.from_arrays(1e-4, *(jnp.zeros((100, 2)),) * 4)
+    with pytest.raises(ValueError, match=r"function map is \(3, 3\) but the plant has n = 2 axes"
+                                         r".*FunctionMap\.linear"):
+        fsmc.simulate(plant2, fsmc.Gains.create(2), sc2)
+    with pytest.raises(ValueError, match=r"Plant\.viscous has shape \(3,\) but mass has n = 2"):
+        fsmc.Plant.create(mass=[1.0, 2.0], force_limit=10.0, viscous=[1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match=r"Gains\.D has shape \(3,\) but the machine has n = 2"):
+        fsmc.Gains.create(2, D=[1.0, 2.0, 3.0])
 
 
 def test_bad_controller_options():

@@ -2,8 +2,9 @@
 
 Each record is a frozen dataclass registered with `jax.tree_util.register_dataclass`. A field
 declared with `spec(...)` is an array leaf and carries, in its metadata, everything the rest
-of the package needs to know about it: its per-sample shape ((3,) per leg or coordinate, ()
-scalar, None when it depends on the data), the rule its values obey (`RULES`), its unit and
+of the package needs to know about it: its per-sample shape (`AXES`, i.e. (n,), per axis or
+function coordinate, with n the machine's number of axes; () scalar; None when it depends on
+the data), the rule its values obey (`RULES`), its unit and
 whether the tuner may move it. Fields declared with `static(...)` are hashable metadata.
 
 The constructor stores what it is given unchanged (JAX rebuilds records with tracers or
@@ -31,6 +32,17 @@ RULES = {
 }
 
 
+N = "n"  # the machine's number of axes in a declared shape
+AXES = (N,)  # per axis or per function coordinate
+
+
+def concrete(shape: tuple, n: int | None) -> tuple:
+    """``shape`` with the axis count `N` replaced by ``n``."""
+    if N in shape and n is None:
+        raise ValueError("the number of axes is not known here")
+    return tuple(n if d == N else d for d in shape)
+
+
 @dataclasses.dataclass(frozen=True)
 class Spec:
     """What a record's array field is: per-sample shape, value rule, unit, tunability."""
@@ -40,6 +52,11 @@ class Spec:
     unit: str = ""
     tunable: bool = False
     doc: str = ""
+
+    @property
+    def per_axis(self) -> bool:
+        """Whether the field has one entry per axis (its last dimension is n)."""
+        return bool(self.shape) and self.shape[-1] == N
 
 
 def spec(shape, rule: str = "any", *, unit: str = "", tunable: bool = False, doc: str = "",
@@ -70,8 +87,9 @@ def is_number_like(value: Any) -> bool:
     return arr.dtype.kind in "fiu"
 
 
-def coerce(value: Any, shape: tuple[int, ...] | None, where: str = "value") -> Any:
-    """A float array of the default dtype; a scalar is broadcast to a per-leg ``shape``.
+def coerce(value: Any, shape: tuple | None, where: str = "value", n: int | None = None) -> Any:
+    """A float array of the default dtype; a scalar is broadcast to ``shape`` (with the axis
+    count ``n`` where the shape says `N`; a scalar stays a scalar while n is unknown).
 
     Rejects what is not a real number or array of them (bool, str, complex, None, dict),
     naming ``where`` (e.g. ``"Gains.C"``).
@@ -85,8 +103,8 @@ def coerce(value: Any, shape: tuple[int, ...] | None, where: str = "value") -> A
                 kind = f"array of dtype {value.dtype}"
             raise ValueError(f"{where} must be a real number or array of real numbers, got {kind}: {value!r}")
         arr = jnp.asarray(value, dtype=float)
-    if shape and arr.ndim == 0:
-        arr = jnp.broadcast_to(arr, shape)
+    if shape and arr.ndim == 0 and (N not in shape or n is not None):
+        arr = jnp.broadcast_to(arr, concrete(shape, n))
     return arr
 
 
@@ -98,12 +116,22 @@ class Record:
         """Array field name -> `Spec`, in declaration order."""
         return {f.name: f.metadata["spec"] for f in dataclasses.fields(cls) if "spec" in f.metadata}
 
+    @property
+    def n(self) -> int | None:
+        """The number of axes: the last size of the first per-axis field (None if none)."""
+        for name, sp in self.specs().items():
+            if sp.per_axis:
+                shape = jnp.shape(getattr(self, name))
+                if shape:
+                    return int(shape[-1])
+        return None
+
     @classmethod
     def static_names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in dataclasses.fields(cls) if f.metadata.get("static"))
 
     def replace(self, **fields: Any):
-        """A copy with ``fields`` changed; scalars broadcast to per-leg (3,) arrays.
+        """A copy with ``fields`` changed; scalars broadcast to the record's n axes.
 
         A value that is not a real number (or array of them) is a `ValueError` naming the field.
         """
@@ -113,9 +141,9 @@ class Record:
             raise ValueError(
                 f"{type(self).__name__} has no field {unknown[0]!r}; fields are {sorted(names)}"
             )
-        specs = self.specs()
+        specs, n = self.specs(), self.n
         new = {
-            k: (coerce(v, specs[k].shape, f"{type(self).__name__}.{k}") if k in specs else v)
+            k: (coerce(v, specs[k].shape, f"{type(self).__name__}.{k}", n) if k in specs else v)
             for k, v in fields.items()
         }
         return dataclasses.replace(self, **new)

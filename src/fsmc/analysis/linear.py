@@ -63,7 +63,7 @@ from fsmc.model.function_map import EQ26
 from fsmc.model.gains import Gains
 from fsmc.model.plant import Plant
 from fsmc.model.scenario import Scenario
-from fsmc.model.triples import each, split
+from fsmc.model.lanes import each, split
 from fsmc.rollout.step import Inputs, Loop, State
 from fsmc.rollout.validate import check_gains, check_plant
 

@@ -1,4 +1,4 @@
-"""The environment the legs can touch (paper eq. 2): a unilateral spring-damper per leg.
+"""The environment the axes can touch (paper eq. 2): a unilateral spring-damper per axis.
 
 With penetration ``p = q - position``, ``f_env = max(0, stiffness p + damping qd)`` where
 ``p > 0`` and zero elsewhere (mode "exact"). Mode "smooth" replaces both switches with
@@ -13,45 +13,59 @@ import math
 import jax
 import jax.numpy as jnp
 
-from fsmc._pytree import Record, coerce, record, spec, static
+import numpy as np
+
+from fsmc._pytree import AXES, Record, coerce, record, spec, static
 
 MODES = ("exact", "smooth")
 
 
 @record
 class Environment(Record):
-    """A surface under each leg (arrays (3,)); ``mode`` and ``width`` are static.
+    """A surface under each axis (arrays (n,); scalars stand for every axis); ``mode`` and
+    ``width`` are static.
 
     Example:
         >>> env = fsmc.Environment.create(position=1e-6, stiffness=1e6, damping=1e3)
     """
 
-    position: jax.Array = spec((3,), "any", unit="m", doc="leg position where contact begins")
-    stiffness: jax.Array = spec((3,), "nonneg", unit="N/m")
-    damping: jax.Array = spec((3,), "nonneg", unit="N s/m")
+    position: jax.Array = spec(AXES, "any", unit="m", doc="axis position where contact begins")
+    stiffness: jax.Array = spec(AXES, "nonneg", unit="N/m")
+    damping: jax.Array = spec(AXES, "nonneg", unit="N s/m")
     mode: str = static("exact", doc="'exact' or 'smooth' switches")
     width: float = static(1e-9, doc="m, smoothing length of mode 'smooth'")
 
     @classmethod
     def create(cls, position, stiffness, damping, *, mode: str = "exact",
-               width: float = 1e-9) -> "Environment":
-        """Broadcasts scalars to (3,) and checks the mode and width."""
+               width: float = 1e-9, n: int | None = None) -> "Environment":
+        """Checks the mode and width; scalars broadcast to the n axes (n from ``n`` or the
+        arrays given; with scalars alone they stay scalars and stand for every axis of the
+        plant the environment meets). Arrays of different lengths are refused, naming them."""
         if mode not in MODES:
             raise ValueError(f"Environment.mode must be one of {MODES}, got {mode!r}")
         if isinstance(width, bool) or not isinstance(width, (int, float)) or not (
                 math.isfinite(width) and width > 0):
             raise ValueError(f"Environment.width must be a positive number, got {width!r}")
-        return cls(
-            position=coerce(position, (3,), "Environment.position"),
-            stiffness=coerce(stiffness, (3,), "Environment.stiffness"),
-            damping=coerce(damping, (3,), "Environment.damping"),
-            mode=mode,
-            width=float(width),
-        )
+        raw = {k: coerce(v, None, f"Environment.{k}") for k, v in
+               (("position", position), ("stiffness", stiffness), ("damping", damping))}
+        sizes = {k: v.shape[-1] for k, v in raw.items() if v.ndim}
+        if n is None and sizes:
+            n = next(iter(sizes.values()))
+        for k, v in raw.items():
+            if v.ndim > 1 or (v.ndim == 1 and v.shape[0] != n):
+                raise ValueError(f"Environment.{k} has shape {tuple(v.shape)} but the environment "
+                                 f"has n = {n} axes ({', '.join(f'{a}: {b}' for a, b in sizes.items())})")
+        return cls(**{k: coerce(v, AXES, f"Environment.{k}", n) for k, v in raw.items()},
+                   mode=mode, width=float(width))
+
+    def for_axes(self, n: int) -> "Environment":
+        """This environment with scalar fields broadcast to n axes."""
+        return self.replace(**{k: jnp.broadcast_to(jnp.asarray(getattr(self, k)), (n,))
+                               for k in self.specs() if np.ndim(getattr(self, k)) == 0})
 
 
 def contact(mode: str, width: float, position, stiffness, damping, q, qd):
-    """Contact force [N] on one leg (elementwise), pushing back (positive opposes positive q)."""
+    """Contact force [N] on one axis (elementwise), pushing back (positive opposes positive q)."""
     p = q - position
     raw = stiffness * p + damping * qd
     if mode == "exact":
@@ -65,5 +79,5 @@ def contact(mode: str, width: float, position, stiffness, damping, q, qd):
 
 
 def contact_force(env: Environment, q: jax.Array, qd: jax.Array) -> jax.Array:
-    """Contact force (3,) [N] of every leg at positions ``q`` and velocities ``qd`` (3,)."""
+    """Contact force (n,) [N] of every axis at positions ``q`` and velocities ``qd`` (n,)."""
     return contact(env.mode, env.width, env.position, env.stiffness, env.damping, q, qd)

@@ -20,7 +20,7 @@ With equal bandwidths the two observers are algebraically identical: the linear 
 with the scalar filter. They differ when ``g`` differs across coordinates or legs.
 
 Each strategy has ``constants(g, dt, discretisation)`` (once per run), ``init``, ``estimate``,
-``control`` and ``update``, all acting on triples (one array per coordinate or leg). The
+``control`` and ``update``, all acting on lanes (one array per coordinate or leg). The
 controller's measurements reach them as a `Measured` record.
 """
 
@@ -31,29 +31,29 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from fsmc.model.triples import Triple, each
+from fsmc.model.lanes import Lanes, each
 
 DISCRETISATIONS = ("sampled", "exact")
 
 
 class Measured(NamedTuple):
-    """What the controller knows at a sample (triples), and its function map (static)."""
+    """What the controller knows at a sample (lanes), and its function map (static)."""
 
-    q: Triple  # m, measured leg positions
-    qd: Triple  # m/s, measured leg velocities
-    phid: Triple  # function-space velocity J(q) qd
-    curv: Triple | None  # Jdot qd (None for a constant map)
-    mn: Triple  # kg, nominal leg masses
+    q: Lanes  # m, measured leg positions
+    qd: Lanes  # m/s, measured leg velocities
+    phid: Lanes  # function-space velocity J(q) qd
+    curv: Lanes | None  # Jdot qd (None for a constant map)
+    mn: Lanes  # kg, nominal leg masses
     fm: Any  # the FunctionMap
 
 
 class Law(NamedTuple):
-    """The sliding-mode terms of a sample (triples per coordinate) the estimators combine."""
+    """The sliding-mode terms of a sample (lanes per coordinate) the estimators combine."""
 
-    sigma: Triple
-    psi: Triple
-    phidd_des: Triple  # eq. 6
-    Q: Triple
+    sigma: Lanes
+    psi: Lanes
+    phidd_des: Lanes  # eq. 6
+    Q: Lanes
     dt: Any
     first: Any  # bool: sample 0
 
@@ -62,17 +62,17 @@ class Estimate(NamedTuple):
     """A disturbance estimate in function space [m/s^2], per leg [N] and in the observer's
     own units (``own``: the units of its state and its filter)."""
 
-    phi: Triple
-    legs: Triple
-    own: Triple
+    phi: Lanes
+    legs: Lanes
+    own: Lanes
 
 
 class Filter(NamedTuple):
     """The observer's first-order filter: pole ``a``, ``b = 1 - a``, velocity gain ``L``."""
 
-    a: Triple
-    b: Triple
-    L: Triple
+    a: Lanes
+    b: Lanes
+    L: Lanes
 
 
 def low_pass(c: Filter, z, x):
@@ -80,11 +80,11 @@ def low_pass(c: Filter, z, x):
     return each(lambda zi, a, b, xi: a * zi + b * xi, z, c.a, c.b, x)
 
 
-def _add_curv(u: Triple, curv: Triple | None) -> Triple:
+def _add_curv(u: Lanes, curv: Lanes | None) -> Lanes:
     return u if curv is None else each(lambda x, c: x + c, u, curv)
 
 
-def observer_filter(g: Triple, dt, discretisation: str) -> Filter:
+def observer_filter(g: Lanes, dt, discretisation: str) -> Filter:
     """The observer's constants from its bandwidth ``g`` [rad/s] (one run, before the loop)."""
     if discretisation not in DISCRETISATIONS:
         raise ValueError(f"dob_discretisation must be one of {DISCRETISATIONS}, got {discretisation!r}")

@@ -1,6 +1,8 @@
-"""Function space: the role map Phi(q) from leg coordinates to controlled functions.
+"""Function space: the role map Phi(q) from axis coordinates to controlled functions.
 
-The paper's map (eq. 26) is linear, ``phi = Tm @ q`` with
+A machine of n single-DOF axes is controlled in n function coordinates ``phi = Phi(q)``
+(paper section 3). The paper's three-legged platform uses the linear map of eq. 26,
+``phi = Tm @ q`` with
 
     Tm = [[1, 1, 1],     translation along z      (eq. 21)
           [1,-1, 0],     rotation about AM3       (eq. 23)
@@ -10,9 +12,9 @@ The virtual plants are ``phidd = J (F / mass) + Jdot qd - d``. The control is un
 ``rank(Q_Phi @ J) = n`` (paper section 3); with diagonal positive Q that is ``rank(J) = n``,
 checked here: a rank-deficient map raises `ValueError` naming its rank.
 
-Every method takes leg quantities either as arrays whose last axis holds the three legs
-(``(..., 3)``, returning the same) or as *triples*, tuples of three arrays of any common batch
-shape (returning a triple): the closed loop works on triples, one array per leg or
+Every method takes axis quantities either as arrays whose last axis holds the n axes
+(``(..., n)``, returning the same) or as *lanes*, tuples of n arrays of any common batch
+shape (returning a lane tuple): the closed loop works on lanes, one array per axis or
 coordinate. A constant map is applied as sums of the entries scaled by Python floats.
 """
 
@@ -26,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fsmc.model.triples import join, split
+from fsmc.model.lanes import join, split
 
 EQ26 = ((1.0, 1.0, 1.0), (1.0, -1.0, 0.0), (1.0, 0.0, -1.0))
 
@@ -38,9 +40,15 @@ def _real_matrix(matrix) -> np.ndarray:
         raw = np.asarray(matrix)
         m = None if np.iscomplexobj(raw) else raw.astype(float)
     except (TypeError, ValueError):
-        raise ValueError(f"FunctionMap matrix must be a (3, 3) array of numbers, got {matrix!r}") from None
+        raise ValueError(f"FunctionMap matrix must be an (n, n) array of numbers, got {matrix!r}") from None
     if m is None:
         raise ValueError(f"FunctionMap matrix must be real, got complex entries {matrix!r}")
+    return m
+
+
+def _square(m: np.ndarray) -> np.ndarray:
+    if m.ndim != 2 or m.shape[0] != m.shape[1] or m.shape[0] < 1:
+        raise ValueError(f"FunctionMap matrix must be square, (n, n) with n >= 1, got shape {m.shape}")
     return m
 
 
@@ -80,7 +88,7 @@ def matvec_rows(matrix: tuple[tuple[float, ...], ...], entries) -> tuple:
 
 
 def _both(method):
-    """Let a triple-based method also take and return (..., 3) arrays."""
+    """Let a lane-based method also take and return (..., n) arrays."""
 
     @functools.wraps(method)
     def wrapper(self, *args):
@@ -93,11 +101,11 @@ def _both(method):
 
 @dataclasses.dataclass(frozen=True)
 class FunctionMap:
-    """A role map Phi: R^3 -> R^3 (static, hashable; lives in `Controller.function_map`).
+    """A role map Phi: R^n -> R^n (static, hashable; lives in `Controller.function_map`).
 
-    Build one with `FunctionMap.linear(matrix)` (default: eq. 26) or
-    `FunctionMap.nonlinear(phi)` for a smooth ``phi(q)`` ((3,) -> (3,)) whose Jacobian comes
-    from `jax.jacfwd`.
+    Build one with `FunctionMap.linear(matrix)` for any full-rank (n, n) matrix (default:
+    eq. 26, n = 3) or `FunctionMap.nonlinear(phi)` for a smooth ``phi(q)`` ((n,) -> (n,))
+    whose Jacobian comes from `jax.jacfwd`.
 
     Example:
         >>> fm = fsmc.FunctionMap.linear([[1, 1, 1], [1, -1, 0], [0, 1, -1]])
@@ -110,9 +118,7 @@ class FunctionMap:
         if (self.matrix is None) == (self.phi_fn is None):
             raise ValueError("FunctionMap needs exactly one of matrix or phi_fn")
         if self.matrix is not None:
-            m = _real_matrix(self.matrix)
-            if m.shape != (3, 3):
-                raise ValueError(f"FunctionMap matrix must have shape (3, 3), got {m.shape}")
+            m = _square(_real_matrix(self.matrix))
             _check_rank(m, "FunctionMap matrix")
             object.__setattr__(self, "matrix", tuple(tuple(float(x) for x in r) for r in m))
         elif not callable(self.phi_fn):
@@ -120,20 +126,41 @@ class FunctionMap:
 
     @classmethod
     def linear(cls, matrix=EQ26) -> "FunctionMap":
-        """A constant map ``phi = matrix @ q``; rejects a rank-deficient matrix."""
-        m = _real_matrix(matrix)
-        if m.shape != (3, 3):
-            raise ValueError(f"FunctionMap matrix must have shape (3, 3), got {m.shape}")
+        """A constant map ``phi = matrix @ q`` for any (n, n) matrix; rejects a rank-deficient
+        one, naming its rank."""
+        m = _square(_real_matrix(matrix))
         return cls(matrix=tuple(tuple(r) for r in m))
 
     @classmethod
+    def identity(cls, n: int) -> "FunctionMap":
+        """``phi = q``: every axis controlled on its own (n axes)."""
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"FunctionMap.identity n must be an int >= 1, got {n!r}")
+        return cls.linear(np.eye(int(n)))
+
+    @classmethod
     def nonlinear(cls, phi: Callable[[jax.Array], jax.Array]) -> "FunctionMap":
-        """A smooth map ``phi(q)`` (3,) -> (3,); rank is checked at the scenario's q0."""
+        """A smooth map ``phi(q)`` (n,) -> (n,); rank is checked at the scenario's q0."""
         return cls(matrix=None, phi_fn=phi)
 
     @property
     def is_linear(self) -> bool:
         return self.matrix is not None
+
+    @property
+    def n(self) -> int | None:
+        """The number of coordinates of a linear map (None for a nonlinear one: its size is
+        that of the q it is evaluated at)."""
+        return None if self.matrix is None else len(self.matrix)
+
+    def check_size(self, n: int, where: str = "the plant") -> None:
+        """`ValueError` naming both sizes if this map does not act on ``n`` axes."""
+        if self.matrix is not None and len(self.matrix) != n:
+            m = len(self.matrix)
+            hint = (" (the default map is the paper's eq. 26 for three legs: give "
+                    "Controller(function_map=fsmc.FunctionMap.linear(J)) with an (n, n) J)"
+                    if self.matrix == EQ26 else "")
+            raise ValueError(f"the function map is ({m}, {m}) but {where} has n = {n} axes{hint}")
 
     @functools.cached_property
     def inverse_matrix(self) -> tuple[tuple[float, ...], ...]:
@@ -148,7 +175,7 @@ class FunctionMap:
     def _jvp(self, q, v):
         return jax.jvp(self.phi_fn, (q,), (v,))[1]
 
-    # --- triple-based core (arrays (..., 3) accepted too) ---------------------------------
+    # --- lane-based core (arrays (..., n) accepted too) ---------------------------------
 
     @_both
     def phi(self, q):
@@ -158,10 +185,11 @@ class FunctionMap:
         return split(self._vec(self.phi_fn, "(n)->(n)")(join(q)))
 
     def jacobian(self, q: jax.Array) -> jax.Array:
-        """J = dPhi/dq (..., 3, 3) at q (..., 3)."""
+        """J = dPhi/dq (..., n, n) at q (..., n)."""
         q = jnp.asarray(q)
         if self.is_linear:
-            return jnp.broadcast_to(jnp.asarray(self.matrix, dtype=q.dtype), q.shape[:-1] + (3, 3))
+            n = len(self.matrix)
+            return jnp.broadcast_to(jnp.asarray(self.matrix, dtype=q.dtype), q.shape[:-1] + (n, n))
         return self._vec(jax.jacfwd(self.phi_fn), "(n)->(n,n)")(q)
 
     @_both

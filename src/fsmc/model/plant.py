@@ -1,13 +1,16 @@
-"""The plant: three prismatic legs, each a DC motor driving a lead screw (paper eq. 1, sec. 3).
+"""The plant: n single-DOF axes (paper eq. 1, sec. 3); the paper's machine has three
+prismatic legs, each a DC motor driving a lead screw.
 
-Per leg i, with the applied force held over a sample (zero-order hold):
+Per axis i, with the applied force held over a sample (zero-order hold):
 
     mass_i * qdd_i = F_i - viscous_i * qd_i - coulomb_i * tanh(qd_i / v_s)
                      - gravity_load_i - f_dis_i - f_env_i(q, qd)
 
 All forces in newtons, positions in metres. The integrator is classical RK4 with ``n_sub``
-equal substeps per sample. The kernels below are elementwise: they act on one leg's arrays
-of any batch shape, and the closed loop calls them once per leg.
+equal substeps per sample. The kernels below are elementwise: they act on one axis's arrays
+of any batch shape, and the axis strategy (`fsmc.model.axes`) calls them once per axis.
+n is the length of ``mass``; `Plant.create` builds a plant of any n, `paper_plant` the
+paper's three legs.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from fsmc._pytree import Record, coerce, record, spec
+from fsmc._pytree import AXES, Record, coerce, record, spec
 
 # Datasheet and reading choices behind `paper_plant` (docs/model.md, "Plant").
 ROTOR_INERTIA = 11e-7  # kg m^2, Faulhaber 2642 012 CR (paper)
@@ -26,26 +29,58 @@ TORQUE_CONSTANT = 16.9e-3  # N m / A (paper; datasheet unit mN m / A)
 LEAD = 0.5e-3  # m per revolution, fine-pitch screw (choice)
 KU = 1e-5  # kg m^2, the paper's Ku read as the nominal shaft inertia (choice)
 
-LEG = (3,)
-
-
 @record
 class Plant(Record):
-    """Physical leg parameters (arrays; per leg (3,) unless noted).
+    """Physical axis parameters (arrays; per axis (n,) unless noted).
 
     Example:
         >>> plant = fsmc.paper_plant().replace(quantum=0.0)   # perfect position sensor
+        >>> stage = fsmc.Plant.create(mass=[2.0, 2.5], force_limit=100.0, viscous=5.0)
     """
 
-    mass: jax.Array = spec(LEG, "pos", unit="kg", doc="true translational inertia of each leg")
-    mass_nominal: jax.Array = spec(LEG, "pos", unit="kg", doc="what the controller believes")
-    viscous: jax.Array = spec(LEG, "nonneg", unit="N s/m", doc="viscous friction")
-    coulomb: jax.Array = spec(LEG, "nonneg", unit="N", doc="Coulomb friction level")
+    mass: jax.Array = spec(AXES, "pos", unit="kg", doc="true translational inertia of each leg")
+    mass_nominal: jax.Array = spec(AXES, "pos", unit="kg", doc="what the controller believes")
+    viscous: jax.Array = spec(AXES, "nonneg", unit="N s/m", doc="viscous friction")
+    coulomb: jax.Array = spec(AXES, "nonneg", unit="N", doc="Coulomb friction level")
     v_s: jax.Array = spec((), "pos", unit="m/s", doc="tanh smoothing of Coulomb friction")
-    gravity_load: jax.Array = spec(LEG, "any", unit="N", doc="constant load share")
-    force_limit: jax.Array = spec(LEG, "pos", unit="N", doc="actuator saturation level")
+    gravity_load: jax.Array = spec(AXES, "any", unit="N", doc="constant load share")
+    force_limit: jax.Array = spec(AXES, "pos", unit="N", doc="actuator saturation level")
     quantum: jax.Array = spec((), "nonneg", unit="m", doc="position sensor resolution (0 = none)")
     pos_noise: jax.Array = spec((), "nonneg", unit="m", doc="std of additive position noise")
+
+    @classmethod
+    def create(cls, *, mass, force_limit, **fields) -> "Plant":
+        """A plant of n axes, n the length of ``mass`` [kg]; scalar fields broadcast to n.
+
+        Omitted fields: ``mass_nominal = mass`` (the controller knows the masses), no
+        friction, gravity load or sensor noise, ``quantum = 0`` (an ideal position sensor),
+        ``v_s = 1e-5`` m/s. A field that is not a real number, or an array whose length is
+        not n, is a `ValueError` naming it.
+
+        Example:
+            >>> fsmc.Plant.create(mass=[1.0, 2.0], force_limit=50.0).n
+            2
+        """
+        specs = cls.specs()
+        unknown = sorted(set(fields) - set(specs))
+        if unknown:
+            raise ValueError(f"Plant has no field {unknown[0]!r}; fields are {sorted(specs)}")
+        m = coerce(mass, None, "Plant.mass")
+        if m.ndim == 0:
+            m = m.reshape(1)
+        if m.ndim != 1 or m.shape[0] < 1:
+            raise ValueError(f"Plant.create mass must be a number or a 1-D array of n >= 1 axis "
+                             f"masses, got shape {tuple(m.shape)}")
+        n = int(m.shape[0])
+        values = dict(mass_nominal=m, viscous=0.0, coulomb=0.0, v_s=1e-5, gravity_load=0.0,
+                      quantum=0.0, pos_noise=0.0)
+        values.update(fields, mass=m, force_limit=force_limit)
+        out = {k: coerce(v, specs[k].shape, f"Plant.{k}", n) for k, v in values.items()}
+        for k, v in out.items():
+            if specs[k].per_axis and tuple(v.shape) != (n,):
+                raise ValueError(f"Plant.{k} has shape {tuple(v.shape)} but mass has n = {n} "
+                                 f"axes; give a number or ({n},) values")
+        return cls(**out)
 
 
 def paper_plant(
@@ -75,13 +110,14 @@ def paper_plant(
         viscous=1e-6 * r**2,
         coulomb=0.5e-3 * r,
         v_s=1e-5,
-        gravity_load=platform_mass * 9.81 / 3.0,
+        gravity_load=platform_mass * 9.81 / len(load_shares),
         force_limit=torque_constant * r * current_limit,
         quantum=10e-9,
         pos_noise=0.0,
     )
     specs = Plant.specs()
-    return Plant(**{k: coerce(v, specs[k].shape, f"paper_plant {k}") for k, v in fields.items()})
+    return Plant(**{k: coerce(v, specs[k].shape, f"paper_plant {k}", len(load_shares))
+                    for k, v in fields.items()})
 
 
 # --- Elementwise kernels (one leg, any batch shape) ----------------------------------------
@@ -102,31 +138,8 @@ def acceleration(mass, friction_force, force, load):
     return (force - friction_force - load) / mass
 
 
-def rk4(q, qd, accel: Callable, h, n_sub: int):
-    """Advance ``(q, qd)`` by ``n_sub`` classical RK4 substeps of length ``h`` [s];
-    ``accel(q, qd) -> qdd`` with the force and loads held over the sample (ZOH)."""
-
-    def substep(x, v):
-        k1x, k1v = v, accel(x, v)
-        k2x = v + 0.5 * h * k1v
-        k2v = accel(x + 0.5 * h * k1x, k2x)
-        k3x = v + 0.5 * h * k2v
-        k3v = accel(x + 0.5 * h * k2x, k3x)
-        k4x = v + h * k3v
-        k4v = accel(x + h * k3x, k4x)
-        x = x + (h / 6.0) * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
-        v = v + (h / 6.0) * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
-        return x, v
-
-    if n_sub <= 4:
-        for _ in range(n_sub):
-            q, qd = substep(q, qd)
-        return q, qd
-    return jax.lax.fori_loop(0, n_sub, lambda _, c: substep(*c), (q, qd))
-
-
 def leg_acceleration(plant: Plant, q, qd, force, f_dis, f_env: Callable | None = None):
-    """qdd (3,) [m/s^2] of the true dynamics of all legs (eq. 1); ``f_env(q, qd)`` the contact."""
+    """qdd (n,) [m/s^2] of the true dynamics of all axes (eq. 1); ``f_env(q, qd)`` the contact."""
     load = plant.gravity_load + f_dis
     if f_env is not None:
         load = load + f_env(q, qd)

@@ -1,11 +1,12 @@
 """Scenarios: sample time, initial state and the signals of each sample.
 
-A scenario holds references ``q_ref, qd_ref, qdd_ref`` per leg ((N, 3), m, m/s, m/s^2), a
-deterministic disturbance ``f_dis`` ((N, 3), N per leg), a function-space force reference
-``f_ref`` ((N, 3), N) and, optionally, band-limited white noise added to ``f_dis``: Gaussian
+A scenario of a machine with n axes holds references ``q_ref, qd_ref, qdd_ref`` per axis
+((N, n), m, m/s, m/s^2), a deterministic disturbance ``f_dis`` ((N, n), N per axis), a
+function-space force reference ``f_ref`` ((N, n), N) and, optionally, band-limited white
+noise added to ``f_dis``: Gaussian
 samples of std ``dis_std`` [N] held for ``dis_hold`` samples, drawn from the key given to
 `fsmc.simulate` (so one scenario serves a whole ensemble of disturbance draws). The draws are
-independent per leg unless ``dis_mix`` (3, 3) mixes them (``f = dis_std * dis_mix @ n``):
+independent per axis unless ``dis_mix`` (n, n) mixes them (``f = dis_std * dis_mix @ n``):
 `white_in_function_space` builds the mix of white noise given per function coordinate.
 """
 
@@ -18,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fsmc._pytree import Record, coerce, record, spec, static
+from fsmc._pytree import AXES, N, Record, coerce, record, spec, static
 from fsmc.model.function_map import PAPER_MAP, FunctionMap
 
 
@@ -33,18 +34,23 @@ class Scenario(Record):
     """
 
     dt: jax.Array = spec((), "pos", unit="s", doc="sample time")
-    q_ref: jax.Array = spec(None, unit="m", doc="(N, 3) leg position references")
-    qd_ref: jax.Array = spec(None, unit="m/s", doc="(N, 3)")
-    qdd_ref: jax.Array = spec(None, unit="m/s^2", doc="(N, 3)")
-    f_dis: jax.Array = spec(None, unit="N", doc="(N, 3) deterministic disturbance per leg")
-    f_ref: jax.Array = spec(None, unit="N", doc="(N, 3) function-space force reference (eq. 13)")
-    q0: jax.Array = spec((3,), unit="m", doc="initial leg positions")
-    qd0: jax.Array = spec((3,), unit="m/s", doc="initial leg velocities")
+    q_ref: jax.Array = spec(None, unit="m", doc="(N, n) axis position references")
+    qd_ref: jax.Array = spec(None, unit="m/s", doc="(N, n)")
+    qdd_ref: jax.Array = spec(None, unit="m/s^2", doc="(N, n)")
+    f_dis: jax.Array = spec(None, unit="N", doc="(N, n) deterministic disturbance per axis")
+    f_ref: jax.Array = spec(None, unit="N", doc="(N, n) function-space force reference (eq. 13)")
+    q0: jax.Array = spec(AXES, unit="m", doc="initial axis positions")
+    qd0: jax.Array = spec(AXES, unit="m/s", doc="initial axis velocities")
     dis_std: jax.Array = spec((), "nonneg", unit="N", doc="std of the held white-noise disturbance")
-    dis_mix: jax.Array = spec((3, 3), unit="-", doc="leg mixing of the held white noise: "
-                              "f_noise = dis_std * dis_mix @ n, n standard normal per leg")
+    dis_mix: jax.Array = spec((N, N), unit="-", doc="axis mixing of the held white noise: "
+                              "f_noise = dis_std * dis_mix @ w, w standard normal per axis")
     n_sub: int = static(1, doc="RK4 substeps per sample")
     dis_hold: int = static(10, doc="samples each noise value is held")
+
+    @property
+    def n(self) -> int:
+        """The number of axes (the width of the signals)."""
+        return int(jnp.shape(self.q_ref)[-1])
 
     @property
     def n_steps(self) -> int:
@@ -59,7 +65,8 @@ class Scenario(Record):
                     qd0=None, f_ref=None) -> "Scenario":
         """A scenario from recorded or synthetic signals (no random disturbance).
 
-        ``q0``/``qd0`` default to the first reference sample; ``f_ref`` to zeros.
+        Signals are (N, n) arrays for a machine of n axes. ``q0``/``qd0`` default to the
+        first reference sample; ``f_ref`` to zeros.
         """
         sig = {name: coerce(v, None, f"Scenario.{name}") for name, v in
                (("q_ref", q_ref), ("qd_ref", qd_ref), ("qdd_ref", qdd_ref), ("f_dis", f_dis))}
@@ -69,17 +76,18 @@ class Scenario(Record):
         q0 = q_ref[0] if (q0 is None and first) else q0
         qd0 = sig["qd_ref"][0] if (qd0 is None and first and sig["qd_ref"].ndim == 2
                                    and sig["qd_ref"].shape[0]) else qd0
+        n = q_ref.shape[-1] if q_ref.ndim >= 1 else 1
         return cls(
             dt=coerce(dt, (), "Scenario.dt"), f_ref=f_ref, **sig,
-            q0=coerce(q0 if q0 is not None else 0.0, (3,), "Scenario.q0"),
-            qd0=coerce(qd0 if qd0 is not None else 0.0, (3,), "Scenario.qd0"),
-            dis_std=coerce(0.0, ()), dis_mix=coerce(np.eye(3), None), n_sub=n_sub, dis_hold=1,
+            q0=coerce(q0 if q0 is not None else 0.0, AXES, "Scenario.q0", n),
+            qd0=coerce(qd0 if qd0 is not None else 0.0, AXES, "Scenario.qd0", n),
+            dis_std=coerce(0.0, ()), dis_mix=coerce(np.eye(n), None), n_sub=n_sub, dis_hold=1,
         )
 
     @classmethod
     def from_reference(cls, q_ref, dt, *, f_dis=None, f_ref=None, n_sub: int = 1, q0=None,
                        qd0=None) -> "Scenario":
-        """A scenario from a leg position reference: an (N, 3) array [m] (N >= 3), whose
+        """A scenario from an axis position reference: an (N, n) array [m] (N >= 3), whose
         velocity and acceleration come from second-order finite differences
         (`numpy.gradient`), or a `fsmc.references.Reference` with its exact derivatives.
         ``f_dis`` defaults to zeros.
@@ -92,8 +100,8 @@ class Scenario(Record):
         exact = isinstance(q_ref, tuple) and hasattr(q_ref, "qdd")
         q = np.asarray(coerce(q_ref.q if exact else q_ref, None, "Scenario.from_reference q_ref"),
                        dtype=float)
-        if q.ndim != 2 or q.shape[1] != 3 or q.shape[0] < 3:
-            raise ValueError(f"Scenario.from_reference q_ref must have shape (N, 3) with N >= 3, "
+        if q.ndim != 2 or q.shape[1] < 1 or q.shape[0] < 3:
+            raise ValueError(f"Scenario.from_reference q_ref must have shape (N, n) with N >= 3, "
                              f"got {q.shape}")
         if exact:
             qd, qdd = np.asarray(q_ref.qd, dtype=float), np.asarray(q_ref.qdd, dtype=float)
@@ -114,7 +122,7 @@ def positive_number(name: str, v, *, allow_zero: bool = False) -> float:
     return float(v)
 
 
-MAX_SAMPLES = 10**8  # samples a scenario may hold: its five (N, 3) signals take 12 GB in float64
+MAX_SAMPLES = 10**8  # samples a scenario may hold: five (N, 3) signals take 12 GB in float64
 
 
 def whole_samples(name: str, duration: float, dt: float, *, minimum: int = 1) -> int:
@@ -133,39 +141,61 @@ def whole_samples(name: str, duration: float, dt: float, *, minimum: int = 1) ->
     return int(round(n))
 
 
+def sine_scenario(n: int, horizon: float = 10.0, *, dt: float = 1e-4, amplitude=2e-6,
+                  frequency: float = 1.0, dis_std: float = 2.0, dis_hold_time: float = 1e-3,
+                  n_sub: int = 1, name: str = "sine_scenario") -> Scenario:
+    """Every one of n axes follows ``amplitude*sin(frequency*t)`` [m] (``amplitude`` a number
+    or (n,) per axis) against band-limited white noise on each axis (std ``dis_std`` N, held
+    ``dis_hold_time`` s), drawn from `simulate`'s key. ``horizon`` and ``dis_hold_time`` must be
+    whole numbers of samples ``dt``.
+
+    Example:
+        >>> sc = fsmc.model.scenario.sine_scenario(2, horizon=0.5, amplitude=[1e-6, 0.0])
+    """
+    if isinstance(n, (bool, np.bool_)) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"{name} n must be an int >= 1 (the number of axes), got {n!r}")
+    horizon, dt, dis_hold_time = (positive_number(f"{name} {k}", v) for k, v in
+                                  (("horizon", horizon), ("dt", dt), ("dis_hold_time", dis_hold_time)))
+    frequency, dis_std = (positive_number(f"{name} {k}", v, allow_zero=True)
+                          for k, v in (("frequency", frequency), ("dis_std", dis_std)))
+    amp = np.asarray(coerce(amplitude, None, f"{name} amplitude"), dtype=float)
+    if amp.ndim > 1 or (amp.ndim == 1 and amp.shape[0] != n) or not np.all(np.isfinite(amp)):
+        raise ValueError(f"{name} amplitude must be a finite number or ({n},) per axis, got "
+                         f"{amp.tolist()}")
+    amp = np.broadcast_to(amp, (n,))
+    hold = whole_samples(f"{name} dis_hold_time", dis_hold_time, dt)
+    steps = whole_samples(f"{name} horizon", horizon, dt)
+    t = np.arange(steps) * dt
+    w = frequency
+    s = np.sin(w * t)[:, None] * amp
+    c = (w * np.cos(w * t))[:, None] * amp
+    sc = Scenario.from_arrays(dt, s, c, -w * w * s, np.zeros((steps, n)), n_sub=n_sub)
+    return sc.replace(dis_std=dis_std, dis_hold=hold)
+
+
 def paper_scenario(horizon: float = 10.0, *, dt: float = 1e-4, amplitude: float = 2e-6,
                    frequency: float = 1.0, dis_std: float = 2.0, dis_hold_time: float = 1e-3,
                    n_sub: int = 1) -> Scenario:
-    """The paper's study (sec. 4): every leg follows ``amplitude*sin(frequency*t)`` [m]
-    (pure translation; the rotations must stay at zero) against band-limited white noise on
-    each leg (std ``dis_std`` N, held ``dis_hold_time`` s), drawn from `simulate`'s key.
+    """The paper's study (sec. 4): every leg of the three follows ``amplitude*sin(frequency*t)``
+    [m] (pure translation; the rotations must stay at zero) against band-limited white noise
+    on each leg (std ``dis_std`` N, held ``dis_hold_time`` s), drawn from `simulate`'s key.
     ``horizon`` and ``dis_hold_time`` must be whole numbers of samples ``dt``.
 
     Example:
         >>> sc = fsmc.paper_scenario(horizon=0.5)
     """
-    horizon, dt, dis_hold_time = (positive_number(f"paper_scenario {k}", v) for k, v in
-                                  (("horizon", horizon), ("dt", dt), ("dis_hold_time", dis_hold_time)))
-    amplitude, frequency, dis_std = (positive_number(f"paper_scenario {k}", v, allow_zero=True)
-                                     for k, v in (("amplitude", amplitude), ("frequency", frequency),
-                                                  ("dis_std", dis_std)))
-    hold = whole_samples("paper_scenario dis_hold_time", dis_hold_time, dt)
-    n = whole_samples("paper_scenario horizon", horizon, dt)
-    t = np.arange(n) * dt
-    w = frequency
-    s = amplitude * np.sin(w * t)
-    c = amplitude * w * np.cos(w * t)
-    legs = lambda x: np.repeat(x[:, None], 3, axis=1)
-    sc = Scenario.from_arrays(dt, legs(s), legs(c), legs(-w * w * s), np.zeros((n, 3)), n_sub=n_sub)
-    return sc.replace(dis_std=dis_std, dis_hold=hold)
+    amplitude = positive_number("paper_scenario amplitude", amplitude, allow_zero=True)
+    return sine_scenario(3, horizon, dt=dt, amplitude=amplitude, frequency=frequency,
+                         dis_std=dis_std, dis_hold_time=dis_hold_time, n_sub=n_sub,
+                         name="paper_scenario")
 
 
 def white_in_function_space(scenario: Scenario, plant, std, function_map: FunctionMap = PAPER_MAP,
                             *, masses=None) -> Scenario:
-    """``scenario`` with its held white noise drawn per function coordinate instead of per leg:
+    """``scenario`` with its held white noise drawn per function coordinate instead of per axis:
     independent normals of std ``std`` [m/s^2] (scalar or per coordinate) in function space,
-    applied as leg forces ``mass_nominal * inv(Tm) @ d`` (`function_disturbance`)."""
-    std = np.broadcast_to(np.asarray(std, dtype=float), (3,))
+    applied as axis forces ``mass_nominal * inv(J) @ d`` (`function_disturbance`)."""
+    std = np.broadcast_to(np.asarray(std, dtype=float), (scenario.n,))
     if not np.all(np.isfinite(std)) or np.any(std < 0):
         raise ValueError(f"white_in_function_space std must be finite and >= 0, got {std.tolist()}")
     mix = np.asarray(function_disturbance(plant, jnp.asarray(np.diag(std)), function_map,
@@ -175,8 +205,8 @@ def white_in_function_space(scenario: Scenario, plant, std, function_map: Functi
 
 def function_disturbance(plant, d_phi, function_map: FunctionMap = PAPER_MAP, *,
                          masses=None) -> jax.Array:
-    """Leg forces [N] that act as the function-space disturbance ``d_phi`` [m/s^2]:
-    ``f_dis = mass_nominal * inv(Tm) @ d_phi`` (works on (..., 3) arrays; linear maps).
+    """Axis forces [N] that act as the function-space disturbance ``d_phi`` [m/s^2]:
+    ``f_dis = mass_nominal * inv(J) @ d_phi`` (works on (..., n) arrays; linear maps).
 
     The controller's nominal masses are used, so this is the disturbance the controller sees
     in function space. Where the true masses differ (the paper plant's load shares 1.0, 1.1,
@@ -190,7 +220,8 @@ def function_disturbance(plant, d_phi, function_map: FunctionMap = PAPER_MAP, *,
     if not function_map.is_linear:
         raise ValueError("function_disturbance needs a linear function map")
     d_phi = jnp.asarray(d_phi, dtype=float)
+    function_map.check_size(plant.n)
     inv = jnp.asarray(np.linalg.inv(np.asarray(function_map.matrix)), dtype=d_phi.dtype)
     m = jnp.reshape(plant.mass_nominal if masses is None else jnp.asarray(masses, dtype=float),
-                    (1,) * (d_phi.ndim - 1) + (3,))
+                    (1,) * (d_phi.ndim - 1) + (plant.n,))
     return (d_phi @ inv.T) * m

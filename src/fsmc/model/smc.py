@@ -3,7 +3,7 @@
 Everything here is elementwise: one function coordinate (or leg), any batch shape; per-
 coordinate gains multiply entry by entry (diagonal C, Q, D). The reaching laws and the
 actuator limits are small strategies chosen once by name (`REACHING`, `SATURATION`): each
-has ``constants(gains, smoothing) -> triples`` (computed once per run, before the time loop)
+has ``constants(gains, smoothing) -> lanes`` (computed once per run, before the time loop)
 and an elementwise law.
 """
 
@@ -14,7 +14,7 @@ from typing import Callable
 
 import jax.numpy as jnp
 
-from fsmc.model.triples import each
+from fsmc.model.lanes import each
 
 
 def sliding_variable(C, Q, e, ed, theta=None, Gamma=None, f_phi=None):

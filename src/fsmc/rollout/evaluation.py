@@ -22,7 +22,7 @@ from fsmc.model.environment import Environment
 from fsmc.model.gains import Gains
 from fsmc.model.plant import Plant
 from fsmc.model.scenario import Scenario
-from fsmc.model.triples import each, total
+from fsmc.model.lanes import each, total, zeros as lane_zeros
 from fsmc.rollout.driver import default_segment, rollout
 from fsmc.rollout.step import Loop
 from fsmc.rollout.validate import check_inputs
@@ -33,9 +33,9 @@ UNITS = {"rms_error": "m", "max_error": "m", "rms_force": "N", "chattering": "N/
          "force_error": "N"}
 
 
-def _accumulator(metrics: tuple[str, ...], fm, shape, dtype):
+def _accumulator(metrics: tuple[str, ...], fm, n_axes: int, shape, dtype):
     """Initial sums and the fold ``observe(acc, sample, x)`` for ``metrics``."""
-    zeros = lambda: tuple(jnp.zeros(shape, dtype) for _ in range(3))
+    zeros = lambda: lane_zeros(n_axes, shape, dtype)
     acc0 = {}
     if "rms_error" in metrics:
         acc0["e2"] = zeros()
@@ -70,19 +70,19 @@ def _accumulator(metrics: tuple[str, ...], fm, shape, dtype):
     return acc0, observe
 
 
-def _finish(acc: dict, n: int) -> dict:
+def _finish(acc: dict, n: int, n_axes: int) -> dict:
+    """Means over the n samples and the n_axes axes or coordinates."""
     out = {}
     if "e2" in acc:
-        out["rms_error"] = jnp.sqrt(total(acc["e2"]) / (3 * n))
+        out["rms_error"] = jnp.sqrt(total(acc["e2"]) / (n_axes * n))
     if "e_max" in acc:
-        e = acc["e_max"]
-        out["max_error"] = jnp.maximum(jnp.maximum(e[0], e[1]), e[2])
+        out["max_error"] = functools.reduce(jnp.maximum, acc["e_max"])
     if "f2" in acc:
-        out["rms_force"] = jnp.sqrt(total(acc["f2"]) / (3 * n))
+        out["rms_force"] = jnp.sqrt(total(acc["f2"]) / (n_axes * n))
     if "df" in acc:
-        out["chattering"] = total(acc["df"]) / (3 * max(n - 1, 1))
+        out["chattering"] = total(acc["df"]) / (n_axes * max(n - 1, 1))
     if "ferr2" in acc:
-        out["force_error"] = jnp.sqrt(total(acc["ferr2"]) / (3 * n))
+        out["force_error"] = jnp.sqrt(total(acc["ferr2"]) / (n_axes * n))
     return out
 
 
@@ -92,7 +92,7 @@ def rollout_metrics(plant: Plant, gains: Gains, scenario: Scenario, key: jax.Arr
                     metrics: Sequence[str] = METRICS) -> dict[str, jax.Array]:
     """Unchecked, untransformed core of `evaluate`, over whatever batch the records carry.
 
-    Each record may have leading batch axes before its per-leg axis, broadcasting against
+    Each record may have leading batch axes before its per-axis axis, broadcasting against
     the others and the key array's shape; every returned metric, ``diverged`` and
     ``invalid`` has the broadcast batch shape. ``segment`` is the checkpointed scan's
     segment length (default about sqrt(N); ``scenario.n_steps`` for a plain scan).
@@ -103,10 +103,12 @@ def rollout_metrics(plant: Plant, gains: Gains, scenario: Scenario, key: jax.Arr
     state0 = loop.init(p, scenario)
     xs = loop.inputs(scenario)
     n = scenario.n_steps
-    acc0, observe = _accumulator(metrics, controller.function_map, p.shape, state0.q[0].dtype)
+    n_axes = len(state0.q)
+    acc0, observe = _accumulator(metrics, controller.function_map, n_axes, p.shape,
+                                 state0.q[0].dtype)
     seg = default_segment(n) if segment is None else int(segment)
     _, diverged, acc, _ = rollout(loop, p, state0, xs, observe, acc0, segment=seg)
-    out = {m: jnp.where(diverged, jnp.inf, v) for m, v in _finish(acc, n).items()}
+    out = {m: jnp.where(diverged, jnp.inf, v) for m, v in _finish(acc, n, n_axes).items()}
     out["diverged"] = diverged
     out["invalid"] = p.invalid
     return out
@@ -137,7 +139,7 @@ def evaluate(plant: Plant, gains: Gains, scenario: Scenario, *,
 
     Returns a dict metric name -> scalar, plus ``"diverged"`` and ``"invalid"`` (bools).
     Metrics: ``rms_error`` and ``max_error`` [m] (function space, true state), ``rms_force``
-    [N], ``chattering`` [N/sample], ``force_error`` [N] (RMS of ``Tm f_env - f_ref``). A run
+    [N], ``chattering`` [N/sample], ``force_error`` [N] (RMS of ``J f_env - f_ref``). A run
     that diverged, or whose (traced) values break their rules, scores ``inf`` in every
     metric. ``segment`` sets the checkpointed scan segment (default ~sqrt(N)).
 

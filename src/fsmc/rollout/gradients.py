@@ -64,9 +64,9 @@ def row_gradient(f: Callable, x: jax.Array, mode: str = "auto", configurations: 
 
 @functools.partial(jax.jit, static_argnames=("controller", "metric", "wrt", "mode"))
 def _value_and_grad(plant, gains, scenario, key, environment, controller, metric, wrt, mode):
-    x = jnp.stack([getattr(gains, f) for f in wrt])  # (P, 3)
+    x = jnp.stack([getattr(gains, f) for f in wrt])  # (P, n)
 
-    def f(xs):  # (1, P, 3) -> (1,)
+    def f(xs):  # (1, P, n) -> (1,)
         g = gains.replace(**{n: xs[0, i] for i, n in enumerate(wrt)})
         return rollout_metrics(plant, g, scenario, key, environment, controller,
                                metrics=(metric,))[metric][None]
@@ -81,7 +81,7 @@ def value_and_grad(plant: Plant, gains: Gains, scenario: Scenario, *, metric: st
                    environment: Environment | None = None, mode: str = "auto"):
     """A metric of one run and its gradient with respect to the gain fields ``wrt``.
 
-    Returns ``(value, {field: d value / d field})`` (each gradient (3,), per coordinate).
+    Returns ``(value, {field: d value / d field})`` (each gradient (n,), per coordinate).
     The same numbers as `jax.grad` of `fsmc.evaluate` (to rounding); ``mode`` ``"auto"``
     takes forward mode for one run (cheaper: module docstring), or force ``"forward"`` /
     ``"reverse"``.

@@ -1,7 +1,7 @@
 """Scalar performance measures of a `Trajectory`, each a pure, differentiable function.
 
-Errors are of the true state in function space (``phi - phi_ref``, metres); forces are the
-applied leg forces (newtons). The tuner uses these directly as objectives.
+Errors are of the true state in function space (``phi - phi_ref``, in the coordinates' own
+units: metres for the paper's map); forces are the applied axis forces (newtons). The tuner uses these directly as objectives.
 """
 
 from __future__ import annotations
@@ -11,21 +11,26 @@ import jax.numpy as jnp
 
 from fsmc.rollout.simulation import Trajectory
 
-COORDINATES = ("z", "rot_AM3", "rot_BM2")
+PAPER_COORDINATES = ("z", "rot_AM3", "rot_BM2")  # the names of eq. 26's coordinates in reports
+
+
+def coordinate_names(n: int) -> tuple[str, ...]:
+    """Default names of n function coordinates: ``phi1 .. phin``."""
+    return tuple(f"phi{i + 1}" for i in range(n))
 
 
 def tracking_error(traj: Trajectory) -> jax.Array:
-    """phi - phi_ref (N, 3) [m]."""
+    """phi - phi_ref (N, n)."""
     return traj.phi - traj.phi_ref
 
 
 def rms_error(traj: Trajectory) -> jax.Array:
-    """RMS over time and the three function coordinates [m]."""
+    """RMS over time and the n function coordinates."""
     return jnp.sqrt(jnp.mean(tracking_error(traj) ** 2))
 
 
 def rms_error_per_coordinate(traj: Trajectory) -> jax.Array:
-    """RMS over time of each function coordinate (3,) [m]."""
+    """RMS over time of each function coordinate (n,)."""
     return jnp.sqrt(jnp.mean(tracking_error(traj) ** 2, axis=-2))
 
 
@@ -35,17 +40,17 @@ def max_error(traj: Trajectory) -> jax.Array:
 
 
 def max_error_per_coordinate(traj: Trajectory) -> jax.Array:
-    """Largest absolute error of each function coordinate (3,) [m]."""
+    """Largest absolute error of each function coordinate (n,)."""
     return jnp.max(jnp.abs(tracking_error(traj)), axis=-2)
 
 
 def rms_force(traj: Trajectory) -> jax.Array:
-    """RMS applied force over time and legs [N] (control effort)."""
+    """RMS applied force over time and axes [N] (control effort)."""
     return jnp.sqrt(jnp.mean(traj.force**2))
 
 
 def chattering(traj: Trajectory) -> jax.Array:
-    """Mean absolute force increment per sample, over samples 1..N-1 and legs [N]."""
+    """Mean absolute force increment per sample, over samples 1..N-1 and axes [N]."""
     return jnp.mean(jnp.abs(jnp.diff(traj.force, axis=-2)))
 
 
@@ -57,20 +62,27 @@ ALL = {
 }
 
 
-def summary(traj: Trajectory) -> dict[str, float]:
-    """All scalar metrics, per coordinate too, as Python floats (for reports)."""
+def summary(traj: Trajectory, coordinates: tuple[str, ...] | None = None) -> dict[str, float]:
+    """All scalar metrics, per coordinate too (named by ``coordinates``, default
+    `coordinate_names`; a machine's own in `fsmc.Machine.coordinate_names`), as Python floats."""
+    n = traj.phi.shape[-1]
+    names = coordinate_names(n) if coordinates is None else tuple(coordinates)
+    if len(names) != n:
+        raise ValueError(f"summary: {len(names)} coordinate names for n = {n} coordinates")
     out = {name: float(fn(traj)) for name, fn in ALL.items()}
     for name, fn in (("rms_error", rms_error_per_coordinate), ("max_error", max_error_per_coordinate)):
-        for c, v in zip(COORDINATES, fn(traj)):
+        for c, v in zip(names, fn(traj)):
             out[f"{name}_{c}"] = float(v)
     out["diverged"] = bool(traj.diverged)
     return out
 
 
 def force_error(traj: Trajectory, f_ref: jax.Array, function_map=None) -> jax.Array:
-    """RMS of the function-space contact force ``Tm f_env`` minus ``f_ref`` ((N, 3)) [N]."""
+    """RMS of the function-space contact force ``J f_env`` minus ``f_ref`` ((N, n)) [N]
+    (``function_map`` default: eq. 26, the paper's machine)."""
     from fsmc.model.function_map import PAPER_MAP
 
     fm = PAPER_MAP if function_map is None else function_map
+    fm.check_size(traj.q.shape[-1], "the trajectory")
     f_phi = jax.vmap(fm.to_function)(traj.q, traj.f_env)
     return jnp.sqrt(jnp.mean((f_phi - f_ref) ** 2))

@@ -2,7 +2,7 @@
 
 The loop is the one of `fsmc.rollout.step` (the same `Loop.step` that `evaluate`, `sweep`
 and `tune` drive), scanned by `fsmc.rollout.driver.rollout`; here each sample's rows are
-stacked into (N, 3) arrays.
+stacked into (N, n) arrays (n axes).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from fsmc.model.environment import Environment
 from fsmc.model.gains import Gains
 from fsmc.model.plant import Plant
 from fsmc.model.scenario import Scenario
-from fsmc.model.triples import join
+from fsmc.model.lanes import join
 from fsmc.rollout.driver import rollout
 from fsmc.rollout.step import DIVERGENCE_LIMIT, Loop  # noqa: F401  (re-exported)
 from fsmc.rollout.validate import check_inputs
@@ -29,35 +29,37 @@ TRAJECTORY_WARN_BYTES = 2**30  # a trajectory above this many bytes warns (use `
 
 @record
 class Trajectory(Record):
-    """A simulated run: each field (N, 3) except ``t`` (N,) and the flags ().
+    """A simulated run of a machine with n axes: each field (N, n) except ``t`` (N,) and the
+    flags ().
 
-    ``phi = Tm @ q`` is of the true state; ``d_hat`` is the DOB's disturbance estimate in
-    newtons per leg (zeros without a DOB); ``f_env`` the true contact force per leg.
+    ``phi = J @ q`` (``Phi(q)``) is of the true state; ``d_hat`` is the DOB's disturbance
+    estimate in newtons per axis (zeros without a DOB); ``f_env`` the true contact force per
+    axis.
     ``diverged``: the state left the finite region or |q| > 1 m (it is frozen from then on);
     ``invalid``: a value broke its rule (detectable only at run time under tracing; the run
     is frozen at its initial state).
     """
 
     t: jax.Array = spec(None, unit="s", doc="(N,) sample times")
-    q: jax.Array = spec(None, unit="m", doc="(N, 3) true leg positions")
-    qd: jax.Array = spec(None, unit="m/s", doc="(N, 3) true leg velocities")
-    q_meas: jax.Array = spec(None, unit="m", doc="(N, 3) measured positions")
-    qd_meas: jax.Array = spec(None, unit="m/s", doc="(N, 3) filtered velocities")
-    q_ref: jax.Array = spec(None, unit="m", doc="(N, 3) leg references")
-    force: jax.Array = spec(None, unit="N", doc="(N, 3) applied (saturated) leg forces")
-    sigma: jax.Array = spec(None, doc="(N, 3) sliding variables (function space)")
-    d_hat: jax.Array = spec(None, unit="N", doc="(N, 3) DOB estimate per leg")
-    phi: jax.Array = spec(None, unit="m", doc="(N, 3) function coordinates of the true state")
-    phi_ref: jax.Array = spec(None, unit="m", doc="(N, 3) their references")
-    f_env: jax.Array = spec(None, unit="N", doc="(N, 3) contact force per leg")
+    q: jax.Array = spec(None, unit="m", doc="(N, n) true axis positions")
+    qd: jax.Array = spec(None, unit="m/s", doc="(N, n) true axis velocities")
+    q_meas: jax.Array = spec(None, unit="m", doc="(N, n) measured positions")
+    qd_meas: jax.Array = spec(None, unit="m/s", doc="(N, n) filtered velocities")
+    q_ref: jax.Array = spec(None, unit="m", doc="(N, n) axis references")
+    force: jax.Array = spec(None, unit="N", doc="(N, n) applied (saturated) axis forces")
+    sigma: jax.Array = spec(None, doc="(N, n) sliding variables (function space)")
+    d_hat: jax.Array = spec(None, unit="N", doc="(N, n) DOB estimate per axis")
+    phi: jax.Array = spec(None, unit="m", doc="(N, n) function coordinates of the true state")
+    phi_ref: jax.Array = spec(None, unit="m", doc="(N, n) their references")
+    f_env: jax.Array = spec(None, unit="N", doc="(N, n) contact force per axis")
     diverged: jax.Array = spec((), doc="bool")
     invalid: jax.Array = spec((), doc="bool")
 
 
-def trajectory_bytes(n_steps: int, dtype=None) -> int:
-    """Bytes of a `Trajectory` of ``n_steps`` samples (12 (N, 3) signals and the times)."""
+def trajectory_bytes(n_steps: int, dtype=None, *, n_axes: int) -> int:
+    """Bytes of a `Trajectory` of ``n_steps`` samples (12 (N, n) signals and the times)."""
     itemsize = np.dtype(jnp.result_type(float) if dtype is None else dtype).itemsize
-    return int(n_steps) * (12 * 3 + 1) * itemsize
+    return int(n_steps) * (12 * int(n_axes) + 1) * itemsize
 
 
 def run_trajectory(plant, gains, scenario, key, environment, controller) -> Trajectory:
@@ -99,7 +101,7 @@ def simulate(plant: Plant, gains: Gains, scenario: Scenario, *,
         >>> fsmc.metrics.rms_error(traj)          # metres, function space
     """
     check_inputs(plant, gains, scenario, controller, environment, key)
-    size = trajectory_bytes(scenario.n_steps)
+    size = trajectory_bytes(scenario.n_steps, n_axes=plant.n)
     if size > TRAJECTORY_WARN_BYTES:
         warnings.warn(
             f"simulate: a trajectory of {scenario.n_steps} samples takes about "

@@ -13,12 +13,14 @@ saturation, sensors, function map) to their strategies once; its pure functions 
   1. read the measured interaction force and update the force loop's theta (eq. 13),
   2. form the sliding variable (eq. 3 / 13), the reaching law (eq. 7) and eq. 6,
   3. estimate the equivalent control (eq. 8, or a DOB in function or leg coordinates),
-  4. map back to leg forces and saturate them (eq. 8's sat),
-  5. update the estimator, integrate the legs over the sample (RK4, ZOH) and measure k + 1.
+  4. map back to axis forces and saturate them (eq. 8's sat),
+  5. update the estimator, integrate the axes over the sample (the axis strategy of
+     `fsmc.model.axes`: RK4, ZOH) and measure k + 1.
 
-Every loop quantity is a triple (`fsmc.model.triples`): one array per leg or coordinate, of
-whatever batch shape the inputs broadcast to. Each record may carry leading batch axes before
-its per-leg axis (gains (B, 1, 3), plants (1, E, 3), keys (1, E), ...): a single run has
+Every loop quantity is a lane tuple (`fsmc.model.lanes`): one array per axis or coordinate
+(n of them, n read from the plant), of whatever batch shape the inputs broadcast to. Each
+record may carry leading batch axes before its per-axis axis (gains (B, 1, n), plants
+(1, E, n), keys (1, E), ...): a single run has
 scalars, a sweep (B, K) arrays. The divergence freeze and the metric sums live in the driver
 (`fsmc.rollout.driver`), not here.
 """
@@ -26,6 +28,7 @@ scalars, a sweep (B, K) arrays. The divergence freeze and the metric sums live i
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -33,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fsmc._pytree import RULES
+from fsmc.model import axes as axesmod
 from fsmc.model import environment as envmod
 from fsmc.model import plant as plantmod
 from fsmc.model import sensor
@@ -43,71 +47,71 @@ from fsmc.model.gains import Gains
 from fsmc.model.plant import Plant
 from fsmc.model.scenario import Scenario
 from fsmc.model.smc import REACHING, SATURATION, desired_acceleration, sliding_variable
-from fsmc.model.triples import Triple, each, split, total
+from fsmc.model.lanes import Lanes, any_of, each, split, total, zeros
 
-DIVERGENCE_LIMIT = 1.0  # m; a leg beyond this has left any physical stroke
+DIVERGENCE_LIMIT = 1.0  # m; an axis beyond this has left any physical stroke
 
 
 class Prepared(NamedTuple):
-    """The constants of a run (triples, each entry of its record's batch shape)."""
+    """The constants of a run (lanes, each entry of its record's batch shape)."""
 
     dt: jax.Array  # () s
-    plant: dict  # field -> triple (per-leg fields) or array (scalar fields)
-    gains: dict  # field -> triple per coordinate
-    reach: tuple  # the reaching law's constants (triples)
+    plant: dict  # field -> lane tuple (per-axis fields) or array (scalar fields)
+    gains: dict  # field -> lane tuple per coordinate
+    reach: tuple  # the reaching law's constants (lanes)
     est: Any  # the estimator's constants (`fsmc.model.estimators.Filter` or ())
-    a_v: Triple  # velocity filter poles exp(-g_v dt), per leg
-    env: dict | None  # position, stiffness, damping triples
-    held: jax.Array  # (n_blocks, 3, *key_batch) N: dis_std * the held normal draws
+    a_v: Lanes  # velocity filter poles exp(-g_v dt), per axis
+    env: dict | None  # position, stiffness, damping lanes
+    held: jax.Array  # (n_blocks, n, *key_batch) N: dis_std * the held normal draws
     sensor_key: jax.Array  # key batch of the position-noise stream
     invalid: jax.Array  # (*batch) bool: a value breaks its rule (flagged under tracing)
     shape: tuple  # the full batch shape (static)
 
 
 class State(NamedTuple):
-    """Loop state carried from sample to sample (triples of the full batch shape)."""
+    """Loop state carried from sample to sample (lanes of the full batch shape)."""
 
-    q: Triple  # m, true leg positions
-    qd: Triple  # m/s, true leg velocities
-    q_meas: Triple  # m, measured positions at this sample
-    qd_meas: Triple  # m/s, filtered velocities at this sample
-    est: Any  # the estimator's state (a pytree of triples)
-    theta: Triple | None  # force-loop integral of eq. 13 (None without interaction)
-    z_load: Triple | None  # the observer's filtered load model (None without the observer)
+    q: Lanes  # m, true axis positions
+    qd: Lanes  # m/s, true axis velocities
+    q_meas: Lanes  # m, measured positions at this sample
+    qd_meas: Lanes  # m/s, filtered velocities at this sample
+    est: Any  # the estimator's state (a pytree of lanes)
+    theta: Lanes | None  # force-loop integral of eq. 13 (None without interaction)
+    z_load: Lanes | None  # the observer's filtered load model (None without the observer)
 
 
 class Inputs(NamedTuple):
-    """Signals of one sample (scanned over; triples of (N,) arrays before the scan)."""
+    """Signals of one sample (scanned over; lanes of (N,) arrays before the scan)."""
 
     k: jax.Array  # int32 sample index
-    q_ref: Triple  # m
-    phi_ref: Triple  # function-space references (position, velocity, acceleration)
-    phid_ref: Triple
-    phidd_ref: Triple
-    f_dis: Triple  # N, deterministic disturbance per leg
-    f_ref: Triple  # N, function-space force reference
+    q_ref: Lanes  # m
+    phi_ref: Lanes  # function-space references (position, velocity, acceleration)
+    phid_ref: Lanes
+    phidd_ref: Lanes
+    f_dis: Lanes  # N, deterministic disturbance per axis
+    f_ref: Lanes  # N, function-space force reference
 
 
 class Sample(NamedTuple):
-    """What one step reports (triples): the state at sample k and what it caused."""
+    """What one step reports (lanes): the state at sample k and what it caused."""
 
-    q: Triple
-    qd: Triple
-    q_meas: Triple
-    qd_meas: Triple
-    force: Triple  # N, applied (saturated) leg forces
-    sigma: Triple
-    d_hat: Triple  # N per leg, the estimator's disturbance estimate (zeros without one)
-    f_env: Triple  # N, true contact force per leg
+    q: Lanes
+    qd: Lanes
+    q_meas: Lanes
+    qd_meas: Lanes
+    force: Lanes  # N, applied (saturated) axis forces
+    sigma: Lanes
+    d_hat: Lanes  # N per axis, the estimator's disturbance estimate (zeros without one)
+    f_env: Lanes  # N, true contact force per axis
 
 
-def _legs(x, dtype) -> Triple:
+def _legs(x, dtype) -> Lanes:
     return split(jnp.asarray(x, dtype))
 
 
-def _batch(x, per_leg: bool) -> tuple:
+def _batch(x, per_axis: bool) -> tuple:
     shape = jnp.shape(x)
-    return shape[:-1] if per_leg else shape
+    return shape[:-1] if per_axis else shape
 
 
 def _key_batch(key):
@@ -129,7 +133,7 @@ def _violations(record) -> list:
     for name, sp in type(record).specs().items():
         x = getattr(record, name)
         ok = jnp.isfinite(x) & RULES[sp.rule][0](x)
-        if sp.shape is None:  # (N, 3) signals: unbatched
+        if sp.shape is None:  # (N, n) signals: unbatched
             ok = jnp.all(ok)
         elif sp.shape:  # reduce the per-sample axes, keep the batch axes
             ok = jnp.all(ok, axis=tuple(range(-len(sp.shape), 0)))
@@ -156,6 +160,8 @@ class Loop:
         return cls(controller, scenario.n_sub, scenario.dis_hold, environment.mode,
                    float(environment.width))
 
+    axis = axesmod.RIGID  # the axis strategy (one for every axis of the machine)
+
     @property
     def estimator(self):
         return ESTIMATORS[self.controller.estimator]
@@ -176,20 +182,21 @@ class Loop:
         dtype = jnp.result_type(float)
         cast = lambda rec: jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), rec)
         plant, gains, scenario = cast(plant), cast(gains), cast(scenario)
-        environment = None if environment is None else cast(environment)
+        n = int(jnp.shape(plant.mass)[-1])
+        environment = None if environment is None else cast(environment.for_axes(n))
         keys = _key_batch(key)
         dt = scenario.dt
 
-        pl = {n: (_legs(getattr(plant, n), dtype) if s.shape == (3,) else getattr(plant, n))
-              for n, s in Plant.specs().items()}
-        gn = {n: _legs(getattr(gains, n), dtype) for n in Gains.specs()}
-        shapes = [_batch(getattr(plant, n), s.shape == (3,)) for n, s in Plant.specs().items()]
-        shapes += [_batch(getattr(gains, n), True) for n in Gains.specs()]
+        pl = {f: (_legs(getattr(plant, f), dtype) if s.per_axis else getattr(plant, f))
+              for f, s in Plant.specs().items()}
+        gn = {f: _legs(getattr(gains, f), dtype) for f in Gains.specs()}
+        shapes = [_batch(getattr(plant, f), s.per_axis) for f, s in Plant.specs().items()]
+        shapes += [_batch(getattr(gains, f), True) for f in Gains.specs()]
         shapes.append(keys.shape)
         env = None
         if environment is not None:
-            env = {n: _legs(getattr(environment, n), dtype) for n in Environment.specs()}
-            shapes += [_batch(getattr(environment, n), True) for n in Environment.specs()]
+            env = {f: _legs(getattr(environment, f), dtype) for f in Environment.specs()}
+            shapes += [_batch(getattr(environment, f), True) for f in Environment.specs()]
         shape = tuple(np.broadcast_shapes(*shapes))
 
         ctrl = self.controller
@@ -198,16 +205,16 @@ class Loop:
         a_v = each(lambda g: sensor.velocity_pole(g, dt), gn["g_v"])
 
         # The held white noise and the position-noise stream of every key (`simulate`'s
-        # draws: split the key, normals of shape (n_blocks, 3) from the first half).
+        # draws: split the key, normals of shape (n_blocks, n) from the first half).
         n_blocks = -(-scenario.n_steps // self.dis_hold)
         split_keys = _per_key(jax.random.split, keys)  # (*kb, 2)
         dis_keys, sensor_keys = split_keys[..., 0], split_keys[..., 1]
-        noise = _per_key(lambda k: jax.random.normal(k, (n_blocks, 3), dtype), dis_keys)
-        noise = jnp.moveaxis(noise, (-2, -1), (0, 1))  # (n_blocks, 3, *kb)
+        noise = _per_key(lambda k: jax.random.normal(k, (n_blocks, n), dtype), dis_keys)
+        noise = jnp.moveaxis(noise, (-2, -1), (0, 1))  # (n_blocks, n, *kb)
         mix = scenario.dis_mix
         held = scenario.dis_std * jnp.stack(
-            [mix[i, 0] * noise[:, 0] + mix[i, 1] * noise[:, 1] + mix[i, 2] * noise[:, 2]
-             for i in range(3)], axis=1)
+            [functools.reduce(lambda a, b: a + b, [mix[i, j] * noise[:, j] for j in range(n)])
+             for i in range(n)], axis=1)
 
         bad = _violations(plant) + _violations(gains) + _violations(scenario)
         if environment is not None:
@@ -226,19 +233,19 @@ class Loop:
             phid_ref=fm.velocity(q, qd), phidd_ref=fm.acceleration(q, qd, qdd),
             f_dis=_legs(scenario.f_dis, dtype), f_ref=_legs(scenario.f_ref, dtype))
 
-    def _measure(self, p: Prepared, k, q: Triple, extra: Triple | None = None) -> Triple:
-        """q_meas (triple) of positions q at sample k: noise (when pos_noise > 0, and the
+    def _measure(self, p: Prepared, k, q: Lanes, extra: Lanes | None = None) -> Lanes:
+        """q_meas (lane tuple) of positions q at sample k: noise (when pos_noise > 0, and the
         ``extra`` noise if given), quantiser."""
         pos_noise, quantum = p.plant["pos_noise"], p.plant["quantum"]
-        dtype = q[0].dtype
+        dtype, n = q[0].dtype, len(q)
 
         def draw():
-            n = _per_key(lambda kk: jax.random.normal(jax.random.fold_in(kk, k), (3,), dtype),
-                         p.sensor_key)  # (*kb, 3)
-            return tuple(pos_noise * n[..., i] for i in range(3))
+            w = _per_key(lambda kk: jax.random.normal(jax.random.fold_in(kk, k), (n,), dtype),
+                         p.sensor_key)  # (*kb, n)
+            return tuple(pos_noise * w[..., i] for i in range(n))
 
-        zeros = lambda: tuple(jnp.zeros(p.sensor_key.shape, dtype) for _ in range(3))
-        noise = jax.lax.cond(jnp.any(pos_noise > 0), draw, zeros)
+        noise = jax.lax.cond(jnp.any(pos_noise > 0), draw,
+                             lambda: zeros(n, p.sensor_key.shape, dtype))
         if extra is not None:
             noise = each(lambda a, b: a + b, noise, extra)
         return each(lambda x, n: sensor.quantise(x + n, quantum), q, noise)
@@ -254,12 +261,12 @@ class Loop:
             q_meas = full(self._measure(p, jnp.int32(0), q0))
         m = self._measured(p, q_meas, qd0)
         est = self.estimator.init(p.est, m)
-        zeros = tuple(jnp.zeros(p.shape, dtype) for _ in range(3))
-        theta = zeros if self.interaction else None
-        z_load = zeros if self.observer else None
+        none = zeros(len(q0), p.shape, dtype)
+        theta = none if self.interaction else None
+        z_load = none if self.observer else None
         return State(q0, qd0, q_meas, qd0, est, theta, z_load)
 
-    def _measured(self, p: Prepared, q_m: Triple, qd_m: Triple) -> Measured:
+    def _measured(self, p: Prepared, q_m: Lanes, qd_m: Lanes) -> Measured:
         fm = self.controller.function_map
         curv = None if fm.is_linear else fm.curvature(q_m, qd_m)
         return Measured(q_m, qd_m, fm.velocity(q_m, qd_m), curv, p.plant["mass_nominal"], fm)
@@ -267,7 +274,7 @@ class Loop:
     # --- one sample -------------------------------------------------------------------------
 
     def step(self, p: Prepared, s: State, x: Inputs,
-             sensor_noise: Triple | None = None) -> tuple[State, Sample]:
+             sensor_noise: Lanes | None = None) -> tuple[State, Sample]:
         """One sample. ``sensor_noise`` (optional, m per leg) adds to the measurement that ends
         the sample, before the quantiser (an input of the linearisation)."""
         ctrl, est = self.controller, self.estimator
@@ -277,8 +284,8 @@ class Loop:
         d = est.estimate(p.est, s.est, m)
 
         # Interaction: true contact force (eq. 2) and the controller's measurement of it.
-        zeros = tuple(jnp.zeros_like(v) for v in s.q)
-        f_true = zeros
+        none = tuple(jnp.zeros_like(v) for v in s.q)
+        f_true = none
         if p.env is not None:
             E = p.env
             f_true = each(self._contact, E["position"], E["stiffness"], E["damping"], s.q, s.qd)
@@ -323,9 +330,9 @@ class Loop:
                         P["gravity_load"], P["viscous"], P["coulomb"], m.qd)
             z_load = low_pass(p.est, s.z_load, est.to_own_units(m, load))
 
-        # The legs over one sample, then the measurement of sample k + 1.
+        # The axes over one sample, then the measurement of sample k + 1.
         held = p.held[x.k // self.dis_hold]
-        f_dis = tuple(x.f_dis[i] + held[i] for i in range(3))
+        f_dis = tuple(x.f_dis[i] + held[i] for i in range(len(x.f_dis)))
         q, qd = self._integrate(p, s, force, f_dis)
         if ctrl.ideal_sensor:
             q_meas, qd_meas = q, qd
@@ -336,37 +343,30 @@ class Loop:
 
         new = State(q, qd, q_meas, qd_meas, new_est, theta, z_load)
         sample = Sample(q=s.q, qd=s.qd, q_meas=m.q, qd_meas=m.qd, force=force, sigma=sigma,
-                        d_hat=zeros if d is None else d.legs, f_env=f_true)
+                        d_hat=none if d is None else d.legs, f_env=f_true)
         return new, sample
 
     def _contact(self, position, stiffness, damping, q, qd):
         return envmod.contact(self.env_mode, self.env_width, position, stiffness, damping, q, qd)
 
-    def _integrate(self, p: Prepared, s: State, force: Triple, f_dis: Triple):
-        P, h = p.plant, p.dt / self.n_sub
-        v_s = P["v_s"]
+    def _integrate(self, p: Prepared, s: State, force: Lanes, f_dis: Lanes):
+        h, axis = p.dt / self.n_sub, self.axis
 
-        def leg(i):
-            mass, vis, cou, grav = P["mass"][i], P["viscous"][i], P["coulomb"][i], P["gravity_load"][i]
-            load0 = grav + f_dis[i]
-            if p.env is None:
-                load = lambda x, v: load0
-            else:
+        def one(i):
+            contact = None
+            if p.env is not None:
                 E = p.env
-                load = lambda x, v: load0 + self._contact(E["position"][i], E["stiffness"][i],
-                                                          E["damping"][i], x, v)
+                contact = functools.partial(self._contact, E["position"][i], E["stiffness"][i],
+                                            E["damping"][i])
+            params = axesmod.axis_params(axis, p.plant, i)
+            state = axis.init(s.q[i], s.qd[i])
+            return axis.output(axis.integrate(params, state, force[i], f_dis[i], contact, h,
+                                              self.n_sub))
 
-            def accel(x, v):
-                return plantmod.acceleration(mass, plantmod.friction(vis, cou, v_s, v), force[i],
-                                             load(x, v))
-
-            return plantmod.rk4(s.q[i], s.qd[i], accel, h, self.n_sub)
-
-        q, qd = zip(*(leg(i) for i in range(3)))
+        q, qd = zip(*(one(i) for i in range(len(force))))
         return tuple(q), tuple(qd)
 
     def diverging(self, new: State) -> jax.Array:
         """Per configuration: a state left the finite region or |q| > `DIVERGENCE_LIMIT`."""
-        bad = [~(jnp.isfinite(q) & jnp.isfinite(v)) | (jnp.abs(q) > DIVERGENCE_LIMIT)
-               for q, v in zip(new.q, new.qd)]
-        return (bad[0] | bad[1]) | bad[2]
+        return any_of([~(jnp.isfinite(q) & jnp.isfinite(v)) | (jnp.abs(q) > DIVERGENCE_LIMIT)
+                       for q, v in zip(new.q, new.qd)])

@@ -1,7 +1,7 @@
 """Batch sweeps: many gain sets x many disturbance draws, chunked and sharded over devices.
 
 Each chunk of the gains axis runs as one leg-first rollout (`rollout_metrics` with gains of
-shape (B, 1, 3) against keys of shape (1, K): every loop quantity is a (B, K) array per leg).
+shape (B, 1, n) against keys of shape (1, K): every loop quantity is a (B, K) array per axis).
 With several devices the chunk is split over them with `jax.shard_map`, so each device scans
 its own share and nothing passes between devices during the scan. Results come back as
 NumPy arrays.
@@ -30,8 +30,8 @@ def batch_gains(base: Gains | None = None, **axes) -> Gains:
     """A gains batch from ``base`` (default the paper gains) with the named fields varied
     together.
 
-    Each keyword is a 1-D array of length B (same value in all three coordinates) or a (B, 3)
-    array; the other fields keep their ``base`` values.
+    Each keyword is a 1-D array of length B (same value in all n coordinates) or a (B, n)
+    array; the other fields keep their ``base`` values (n is ``base``'s number of coordinates).
 
     Example:
         >>> C, D = np.meshgrid(np.geomspace(3, 300, 8), np.geomspace(5, 500, 8))
@@ -43,10 +43,12 @@ def batch_gains(base: Gains | None = None, **axes) -> Gains:
     unknown = sorted(set(axes) - set(FIELDS))
     if unknown:
         raise ValueError(f"batch_gains: Gains has no field {unknown[0]!r}; fields: {sorted(FIELDS)}")
+    n = base.n
     for k, v in axes.items():
         shape = np.shape(v)
-        if len(shape) not in (1, 2) or shape[0] < 1 or (len(shape) == 2 and shape[1] != 3):
-            raise ValueError(f"batch_gains: {k} must be a (B,) or (B, 3) array with B >= 1, got shape {shape}")
+        if len(shape) not in (1, 2) or shape[0] < 1 or (len(shape) == 2 and shape[1] != n):
+            raise ValueError(f"batch_gains: {k} must be a (B,) or (B, {n}) array with B >= 1 "
+                             f"(base has n = {n} coordinates), got shape {shape}")
     sizes = {k: np.shape(v)[0] for k, v in axes.items()}
     if len(set(sizes.values())) > 1:
         raise ValueError(f"batch_gains axes must have equal lengths, got {sizes}")
@@ -55,9 +57,9 @@ def batch_gains(base: Gains | None = None, **axes) -> Gains:
     for name in FIELDS:
         if name in axes:
             v = jnp.asarray(axes[name], dtype=float)
-            fields[name] = jnp.broadcast_to(v[:, None], (b, 3)) if v.ndim == 1 else v
+            fields[name] = jnp.broadcast_to(v[:, None], (b, n)) if v.ndim == 1 else v
         else:
-            fields[name] = jnp.broadcast_to(jnp.asarray(getattr(base, name))[None, :], (b, 3))
+            fields[name] = jnp.broadcast_to(jnp.asarray(getattr(base, name))[None, :], (b, n))
     return Gains(**fields)
 
 
@@ -81,7 +83,7 @@ def sweep_chunk(gains, plant, scenario, keys, environment, controller, metrics, 
     of several devices the gain sets (a multiple of the mesh size) are split over it."""
 
     def run(g, p, s, k):
-        g = jax.tree_util.tree_map(lambda a: a[:, None, :], g)  # (B, 1, 3) against keys (1, K)
+        g = jax.tree_util.tree_map(lambda a: a[:, None, :], g)  # (B, 1, n) against keys (1, K)
         out = rollout_metrics(p, g, s, k[None, :], environment, controller,
                               segment=s.n_steps, metrics=metrics)
         return {m: out[m] for m in metrics}

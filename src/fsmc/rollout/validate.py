@@ -15,7 +15,7 @@ import math
 import jax
 import numpy as np
 
-from fsmc._pytree import RULES, is_number_like
+from fsmc._pytree import RULES, concrete, is_number_like
 from fsmc.model.controller import Controller
 from fsmc.model.environment import MODES, Environment
 from fsmc.model.gains import Gains
@@ -54,38 +54,80 @@ def _check_type(owner: str, name: str, value) -> None:
         raise ValueError(f"{owner}.{name} must be a real number or array of them, got {kind}")
 
 
-def _check_record(rec, batch_ndim: int = 0) -> None:
+def _sizes(rec, batch_ndim: int) -> dict:
+    """Per-axis field -> its number of entries (the last size; None for a scalar)."""
+    out = {}
+    for name, sp in type(rec).specs().items():
+        shape = tuple(np.shape(getattr(rec, name)))
+        if sp.per_axis:
+            out[name] = shape[-1] if len(shape) > batch_ndim else None
+    return out
+
+
+def _check_record(rec, batch_ndim: int = 0, n: int | None = None, *, scalar_ok=False) -> None:
+    """Types, shapes and values of ``rec``'s fields; per-axis fields must have n entries
+    (n of the record's first per-axis field when not given; scalars too with ``scalar_ok``)."""
     owner = type(rec).__name__
+    if n is None:
+        n = next((v for v in _sizes(rec, batch_ndim).values() if v is not None), None)
     for name, sp in type(rec).specs().items():
         value = getattr(rec, name)
         _check_type(owner, name, value)
         if sp.shape is not None:
-            _check_shape(owner, name, value, sp.shape, batch_ndim)
+            if scalar_ok and sp.per_axis and np.ndim(value) == batch_ndim:
+                pass
+            elif n is None:  # no per-axis array at all: every per-axis field is a scalar
+                raise ValueError(f"{owner}.{name} must have one entry per axis, shape (n,), got "
+                                 f"{tuple(np.shape(value))}")
+            else:
+                _check_shape(owner, name, value, concrete(sp.shape, n), batch_ndim)
         _check_value(owner, name, value, sp.rule)
 
 
-def check_plant(plant: Plant, batch_ndim: int = 0) -> None:
+def check_plant(plant: Plant, batch_ndim: int = 0) -> int:
+    """Checks ``plant``; returns its number of axes n (the length of ``mass``)."""
     if not isinstance(plant, Plant):
         raise ValueError(f"plant must be a fsmc.Plant, got {type(plant).__name__}")
-    _check_record(plant, batch_ndim)
+    shape = tuple(np.shape(plant.mass))
+    if len(shape) != 1 + batch_ndim or shape[-1] < 1:
+        _check_type("Plant", "mass", plant.mass)
+        raise ValueError(f"Plant.mass must have shape (n,), one mass per axis, got {shape}")
+    n = shape[-1]
+    for name, size in _sizes(plant, batch_ndim).items():
+        if size != n:
+            raise ValueError(f"Plant.{name} has {size} entries but Plant.mass has n = {n} axes")
+    _check_record(plant, batch_ndim, n)
+    return n
 
 
-def check_gains(gains: Gains, batch_ndim: int = 0) -> None:
+def check_gains(gains: Gains, batch_ndim: int = 0, n: int | None = None) -> None:
+    """Checks ``gains`` (n coordinates, the plant's axes, when given)."""
     if not isinstance(gains, Gains):
         raise ValueError(f"gains must be a fsmc.Gains, got {type(gains).__name__}")
-    _check_record(gains, batch_ndim)
+    if n is not None:
+        for name, size in _sizes(gains, batch_ndim).items():
+            if size is not None and size != n:
+                raise ValueError(f"Gains.{name} has {size} entries but the plant has n = {n} axes "
+                                 f"(fsmc.Gains.create({n}, ...) gives gains for {n} coordinates)")
+    _check_record(gains, batch_ndim, n)
     if batch_ndim:
         sizes = {n: tuple(np.shape(getattr(gains, n))[:batch_ndim]) for n in Gains.specs()}
         if len(set(sizes.values())) > 1:
             raise ValueError(f"Gains fields of a batch must have equal leading sizes, got {sizes}")
 
 
-def check_environment(env: Environment | None) -> None:
+def check_environment(env: Environment | None, n: int | None = None) -> None:
+    """Checks ``env`` ((n,) arrays, or scalars that stand for every axis)."""
     if env is None:
         return
     if not isinstance(env, Environment):
         raise ValueError(f"environment must be a fsmc.Environment or None, got {type(env).__name__}")
-    _check_record(env)
+    if n is not None:
+        for name, size in _sizes(env, 0).items():
+            if size is not None and size != n:
+                raise ValueError(f"Environment.{name} has {size} entries but the plant has "
+                                 f"n = {n} axes")
+    _check_record(env, 0, n, scalar_ok=True)
     if env.mode not in MODES:
         raise ValueError(f"Environment.mode must be one of {MODES}, got {env.mode!r}")
     w = env.width
@@ -93,7 +135,8 @@ def check_environment(env: Environment | None) -> None:
         raise ValueError(f"Environment.width must be a positive number, got {w!r}")
 
 
-def check_scenario(sc: Scenario) -> None:
+def check_scenario(sc: Scenario, n_axes: int | None = None) -> None:
+    """Checks ``sc``: (N, n) signals, n the plant's axes when given (else q_ref's width)."""
     if not isinstance(sc, Scenario):
         raise ValueError(f"scenario must be a fsmc.Scenario, got {type(sc).__name__}")
     for name in ("n_sub", "dis_hold"):
@@ -101,20 +144,26 @@ def check_scenario(sc: Scenario) -> None:
         if not isinstance(v, (int, np.integer)) or isinstance(v, (bool, np.bool_)) or v < 1:
             raise ValueError(f"Scenario.{name} must be an int >= 1, got {v!r}")
     n = None
+    width = n_axes
     for name, sp in Scenario.specs().items():
         v = getattr(sc, name)
         _check_type("Scenario", name, v)
         if sp.shape is None:
             shape = tuple(np.shape(v))
-            if len(shape) != 2 or shape[1] != 3 or shape[0] < 1:
-                raise ValueError(f"Scenario.{name} must have shape (N, 3) with N >= 1, got {shape}")
+            if width is None and len(shape) == 2:
+                width = shape[1]
+            if len(shape) != 2 or shape[0] < 1 or shape[1] != width:
+                whose = "the plant has" if n_axes is not None else "q_ref has"
+                want = f"(N, {width})" if width else "(N, n)"
+                raise ValueError(f"Scenario.{name} must have shape {want} with N >= 1 ({whose} "
+                                 f"n = {width} axes), got {shape}")
             if n is None:
                 n = shape[0]
             elif shape[0] != n:
                 raise ValueError(f"Scenario.{name} has {shape[0]} samples but q_ref has {n}; "
                                  "all signals need the same N")
         else:
-            _check_shape("Scenario", name, v, sp.shape, 0)
+            _check_shape("Scenario", name, v, concrete(sp.shape, width), 0)
         _check_value("Scenario", name, v, sp.rule)
 
 
@@ -161,10 +210,11 @@ def check_inputs(plant, gains, scenario, controller, environment=None, key=None,
     batch with ``gains_batch_ndim=1``)."""
     if not isinstance(controller, Controller):
         raise ValueError(f"controller must be a fsmc.Controller, got {type(controller).__name__}")
-    check_plant(plant)
-    check_gains(gains, batch_ndim=gains_batch_ndim)
-    check_scenario(scenario)
-    check_environment(environment)
+    n = check_plant(plant)
+    check_gains(gains, batch_ndim=gains_batch_ndim, n=n)
+    check_scenario(scenario, n)
+    check_environment(environment, n)
+    controller.function_map.check_size(n)
     check_key(key)
     if not controller.function_map.is_linear and not isinstance(scenario.q0, jax.core.Tracer):
         controller.function_map.check_rank_at(scenario.q0)
