@@ -16,9 +16,9 @@ import fsmc
 from fsmc.app import cli
 from fsmc.app import examples
 from fsmc.model import references
-from fsmc.tuning import study as fstudy
-from fsmc.tuning.data import read_record, record_bytes
-from fsmc.tuning.identify import identify, load_identification
+from fsmc.studies import study as fstudy
+from fsmc.identification.records import read_record, record_bytes
+from fsmc.identification.identify import identify, load_identification
 from fsmc.tuning.result import TuneResult, load_gains, load_result, save_gains
 
 TRUTH = fsmc.paper_plant().replace(**examples.TRUE_PLANT)

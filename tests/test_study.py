@@ -12,7 +12,7 @@ import pytest
 
 import fsmc
 from fsmc.app import jobs, sweep_job
-from fsmc.tuning import study
+from fsmc.studies import study
 from fsmc.app.cli import main
 
 

@@ -193,7 +193,7 @@ def test_per_coordinate_parameters_move_each_coordinate():
 def test_one_set_of_defaults():
     import inspect
 
-    from fsmc.tuning import study
+    from fsmc.studies import study
 
     sig = inspect.signature(fsmc.tune).parameters
     st = study.load()

@@ -32,15 +32,15 @@ from fsmc.tuning.search import random_search, tune
 from fsmc.tuning.baselines import baseline
 from fsmc.tuning.pareto import ParetoFront, tune_pareto
 from fsmc.tuning.result import TuneResult, load_gains, load_result, save_gains
-from fsmc.tuning.identify import Identification, identify
+from fsmc.identification.identify import Identification, identify
 
 __version__ = "0.2.0"
 
 # Short names of the modules with heavier imports (matplotlib, ipywidgets), loaded on first
-# use: `from fsmc import study` is `fsmc.tuning.study`, and so on.
+# use: `from fsmc import study` is `fsmc.studies.study`, and so on.
 _LAZY = {
-    "study": "fsmc.tuning.study", "checkpoint": "fsmc.tuning.checkpoint",
-    "data": "fsmc.tuning.data", "examples": "fsmc.app.examples",
+    "study": "fsmc.studies.study", "checkpoint": "fsmc.tuning.checkpoint",
+    "data": "fsmc.identification.records", "examples": "fsmc.app.examples",
     "objectives": "fsmc.tuning.objectives",
     "plots": "fsmc.viz.plots", "tune_plots": "fsmc.viz.tune_plots",
     "interaction_plots": "fsmc.viz.interaction_plots", "widgets": "fsmc.viz.widgets",

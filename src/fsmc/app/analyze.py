@@ -236,7 +236,7 @@ def _run(args) -> int:
     try:
         sets = load_gains(args.gains) if args.gains else None
         if args.study is not None:
-            from fsmc.tuning import study as fstudy
+            from fsmc.studies import study as fstudy
 
             st = fstudy.load(args.study)
             if sets is None:

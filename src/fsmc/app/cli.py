@@ -94,7 +94,7 @@ def _run_reproduce(args) -> int:
     st = None
     try:  # the scenario's own checks (e.g. a horizon shorter than one sample), before any run
         if args.study is not None:
-            from fsmc.tuning import study as fstudy
+            from fsmc.studies import study as fstudy
 
             st = fstudy.load(args.study, horizon=args.horizon)
         horizon = st.scenario().horizon if st is not None else (args.horizon or 10.0)
@@ -149,7 +149,7 @@ def _run_tune(args) -> int:
 
     from fsmc.app import jobs
     from fsmc._files import OutputDir, safe_name
-    from fsmc.tuning import study as fstudy
+    from fsmc.studies import study as fstudy
 
     use_all_cpu_cores()  # before anything starts JAX's backends
     try:
@@ -189,7 +189,7 @@ def _add_identify(subparsers) -> None:
         "identify",
         help="fit the plant to a recorded run: plant.toml, identify.json and fit figures",
         description="Fit masses, friction and gravity load of the legs to a recorded run (CSV "
-        "or NPZ with columns t, q1..q3 [m], F1..F3 [N]; see fsmc.tuning.data) by replaying the "
+        "or NPZ with columns t, q1..q3 [m], F1..F3 [N]; see fsmc.identification.records) by replaying the "
         "recorded forces through the plant model; write the plant as a study fragment.")
     p.add_argument("data", nargs="?", default=None, metavar="DATA",
                    help="the record (default: the example shipped with fsmc, a stage that is "

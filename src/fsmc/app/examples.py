@@ -44,7 +44,7 @@ FILE = "stage_record.csv"
 
 
 def example_record(horizon: float = HORIZON, *, seed: int = 0) -> dict:
-    """The example run as a record (`fsmc.tuning.data.read_record`'s form), in float64."""
+    """The example run as a record (`fsmc.identification.records.read_record`'s form), in float64."""
     with jax.enable_x64(True):
         plant = paper_plant().replace(**TRUE_PLANT)
         ref = multisine(horizon, DT, **REFERENCE)
@@ -63,7 +63,7 @@ def example_path() -> Path:
 
 def write_example(path=None) -> Path:
     """(Re)write the shipped record (``python -m fsmc.app.examples``)."""
-    from fsmc.tuning.data import write_record
+    from fsmc.identification.records import write_record
 
     rec = example_record()
     path = example_path() if path is None else Path(path)

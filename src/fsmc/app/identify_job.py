@@ -2,7 +2,7 @@
 
 Writes to the output folder: ``plant.toml`` (the fitted plant as a study fragment; use it as
 ``[plant] file = ".../plant.toml"`` in a study), ``identify.json`` (the report,
-`fsmc.tuning.identify.load_identification` reads it), ``fit.png`` (measured against simulated
+`fsmc.identification.identify.load_identification` reads it), ``fit.png`` (measured against simulated
 positions) and ``residuals.png``.
 
 Example:
@@ -19,8 +19,8 @@ import numpy as np
 
 from fsmc._files import OutputDir
 from fsmc.model.plant import paper_plant
-from fsmc.tuning.data import read_record
-from fsmc.tuning.identify import PARAMS, identify
+from fsmc.identification.records import read_record
+from fsmc.identification.identify import PARAMS, identify
 
 FILES = ("plant.toml", "identify.json", "fit.png", "residuals.png")
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from fsmc.model.gains import Gains, paper_gains
 from fsmc.rollout.simulation import simulate
-from fsmc.tuning.study import Study
+from fsmc.studies.study import Study
 from fsmc.tuning.search import holdout_keys, random_search, tune  # noqa: F401
 from fsmc.tuning.baselines import baseline
 from fsmc.tuning.pareto import tune_pareto

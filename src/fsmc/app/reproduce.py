@@ -70,7 +70,7 @@ BYTES_PER_SAMPLE = 8 * 1024  # eight full trajectories (and their figures) per s
 
 def check_size(horizon: float) -> None:
     """Refuse a horizon whose eight stored trajectories would exceed `fsmc.study.LIMITS`."""
-    from fsmc.tuning import study as fstudy
+    from fsmc.studies import study as fstudy
 
     need = BYTES_PER_SAMPLE * float(horizon) / 1e-4
     if need > fstudy.LIMITS["memory_bytes"]:
@@ -290,7 +290,7 @@ def run_reproduction(out_dir="results/paper", horizon: float = 10.0, key: int = 
     estimator, sensor, wall time and `fsmc.metrics.summary`), ``dob_placement`` (per
     sensor, `placement_difference` of dob_robot vs dob_function), ``files`` and wall times.
     ``out_dir``: a folder (checked and locked before any run) or an open
-    `fsmc._files.OutputDir`. ``study``: a `fsmc.tuning.study.Study` whose plant, start
+    `fsmc._files.OutputDir`. ``study``: a `fsmc.studies.study.Study` whose plant, start
     gains, scenario, controller options and environment replace the paper's (its horizon
     replaces ``horizon``).
     """

@@ -75,7 +75,7 @@ def check_sweep_size(grid: dict, samples: int, keys: int) -> None:
     """Refuse a sweep whose estimated memory or time exceeds `fsmc.study.LIMITS` (the same
     model as a study's: 4 KiB + 16 bytes per sample for each of the chunk's runs, the gain
     sets and metrics on the host, at `fsmc.study.THROUGHPUT` samples per second)."""
-    from fsmc.tuning import study as fstudy
+    from fsmc.studies import study as fstudy
 
     configs = float(np.prod([float(len(v)) for v in grid.values()]))
     n = max(1.0, float(samples))
@@ -204,7 +204,7 @@ def _run_cli(args) -> int:
     try:
         grid = parse_grid(args.grid or ["C=3:300:12", "D=5:500:12"])
         if args.study is not None:
-            from fsmc.tuning import study as fstudy
+            from fsmc.studies import study as fstudy
 
             st = fstudy.load(args.study, horizon=args.horizon)
             system = dict(plant=st.plant(), gains0=st.gains0(), scenario=st.scenario(),

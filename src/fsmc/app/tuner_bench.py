@@ -40,7 +40,7 @@ CURVE_POINTS = 16  # incumbents scored along each run (the convergence figure, t
 
 
 def study_path(name: str):
-    from fsmc.tuning.study import DEFAULT_STUDY
+    from fsmc.studies.study import DEFAULT_STUDY
 
     if name == "paper":
         return DEFAULT_STUDY
@@ -176,7 +176,7 @@ def plot_convergence(runs: list[dict]):
 
 def run(studies, budgets, seeds: int, methods, out=None, progress: bool = True,
         holdout: int = HOLDOUT) -> dict:
-    from fsmc.tuning import study as fstudy
+    from fsmc.studies import study as fstudy
     from fsmc.tuning.baselines import check_methods
 
     check_methods([m for m in methods if m != "tuned"])

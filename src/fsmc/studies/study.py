@@ -2,7 +2,7 @@
 tuning run needs, so that a study is a file users can diff, share and rerun.
 
 A study describes the system ([plant], [controller], [scenario], [environment], [gains]: see
-`fsmc.tuning.system`, which builds them) and the tuning run ([tune], below).
+`fsmc.studies.schema`, which builds them) and the tuning run ([tune], below).
 Every key is optional and defaults to the value below (the paper setting); an unknown table
 or key, or a value of the wrong type or range, raises `ValueError` naming it
 (``study.tune.steps: ...``) before anything is simulated.
@@ -55,7 +55,7 @@ from typing import Any
 import jax
 
 from fsmc.model.controller import Controller
-from fsmc.tuning.system import system
+from fsmc.studies.schema import system
 
 DEFAULT_STUDY = Path(__file__).resolve().parents[1] / "studies" / "paper.toml"  # package data
 SEED_MAX = 2**32 - 1  # jax.random.key(seed) wraps seeds beyond 32 bits (without x64)
@@ -283,7 +283,7 @@ def from_dict(data: dict, name: str = "study", base: Path | None = None, **overr
 def _samples(name: str, scenario: dict) -> float:
     """Samples per rollout, horizon / dt, from a [scenario] table (checked numbers only; the
     system tables' own checks follow)."""
-    from fsmc.tuning.system import number
+    from fsmc.studies.schema import number
 
     if not isinstance(scenario, dict):
         raise ValueError(f"{name}: [scenario] must be a table, got {scenario!r}")

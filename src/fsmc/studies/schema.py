@@ -207,7 +207,7 @@ def _reference(name: str, data: dict, horizon: float, dt: float, fm, base: Path)
     build, keys = REFERENCE_KINDS[kind]
     _unknown(name, "scenario.reference", data, ("kind", "space") + tuple(keys))
     if kind == "file":
-        from fsmc.tuning.data import read_record
+        from fsmc.identification.records import read_record
 
         rec = read_record(_path(f"{where}.path", data.get("path"), base), dt=dt)
         if "q_ref" not in rec:
@@ -277,7 +277,7 @@ def _disturbances(name: str, data, n: int, dt: float, plant: Plant, fm, base: Pa
             t0 = number(f"{where}.time", kw["time"], lo=0.0)
             f_dis[int(math.ceil(t0 / dt - 1e-9)):] += to_force(np.asarray(mag))
         elif kind == "file":
-            from fsmc.tuning.data import read_record
+            from fsmc.identification.records import read_record
 
             rec = read_record(_path(f"{where}.path", kw["path"], base), dt=dt)
             if "f_dis" not in rec or rec["n"] != n:

@@ -23,7 +23,7 @@ integrated autocorrelation time (so that correlated quantisation error does not 
 independent samples). Reported as one standard deviation per parameter and leg.
 
 Example:
-    >>> rec = fsmc.tuning.data.read_record("run.csv")
+    >>> rec = fsmc.identification.records.read_record("run.csv")
     >>> fit = fsmc.identify(fsmc.paper_plant(), rec)
     >>> fit.plant.mass, fit.std["mass"]
 """
@@ -277,7 +277,7 @@ def identify(plant0: Plant, data: dict, params: Sequence[str] = PARAMS, *,
              progress: bool = True) -> Identification:
     """Fit ``params`` (per-leg fields of `PARAMS`) of ``plant0`` to a recorded run.
 
-    ``data``: a record (`fsmc.tuning.data.read_record`): ``dt``, ``q_meas`` and, for the
+    ``data``: a record (`fsmc.identification.records.read_record`): ``dt``, ``q_meas`` and, for the
     open-loop replay, ``force`` (``f_dis`` if known); for the closed-loop replay, ``q_ref``
     (``qd_ref``, ``qdd_ref`` optional) with the recorded ``gains`` and ``controller``.
     ``holdout``: the fraction at the end kept for validation. ``segment`` [s]: length of the
@@ -289,7 +289,7 @@ def identify(plant0: Plant, data: dict, params: Sequence[str] = PARAMS, *,
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if not isinstance(data, dict) or "q_meas" not in data or "dt" not in data:
-        raise ValueError("data must be a record with dt and q_meas (fsmc.tuning.data.read_record)")
+        raise ValueError("data must be a record with dt and q_meas (fsmc.identification.records.read_record)")
     if not (isinstance(holdout, (int, float)) and 0.0 <= holdout < 0.9):
         raise ValueError(f"holdout must be in [0, 0.9), got {holdout!r}")
     for p in params:

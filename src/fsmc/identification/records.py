@@ -15,7 +15,7 @@ file has one header row of names, then numbers (comma separated; lines starting 
 are comments). Every error names the file, the column and, for a bad number, the row.
 
 Example:
-    >>> rec = fsmc.tuning.data.read_record("run.csv")
+    >>> rec = fsmc.identification.records.read_record("run.csv")
     >>> rec["q_meas"].shape, rec["dt"]
 """
 
