@@ -18,7 +18,8 @@ from hypothesis import strategies as st
 import fsmc
 from fsmc.app import cli, jobs
 from fsmc.tuning import search as search_mod
-from fsmc.studies import study, system
+from fsmc.studies import schema as system
+from fsmc.studies import study
 
 BASE = {"scenario": {"horizon": 0.02},
         "tune": {"ensemble": 2, "holdout": 2, "simulations": 200}}

@@ -1,15 +1,20 @@
 """fsmc: a differentiable JAX simulator and gain tuner for function-space sliding-mode
-motion control of interacting systems (Sabanovic et al., IFAC 2007).
+motion control of interacting systems (Sabanovic et al., IFAC 2007), for machines of any
+number n of single-DOF axes.
 
 The package is layered; each layer imports only the layers above it in this list:
 
-- `fsmc.model`: one sample, no time (plant, sensor, environment, function map, gains,
+- `fsmc.model`: one sample, no time (plant, axes, sensor, environment, function map, gains,
   controller choices, the sliding-mode law, estimators, scenarios);
+- `fsmc.machines`: the catalogue of machines (`Machine`; the paper's platform, a single
+  stage, a dual-drive gantry, a Stewart platform);
 - `fsmc.rollout`: the closed loop over time (the one step, its driver, simulate, evaluate,
   sweep, metrics, input checks);
 - `fsmc.analysis`: the closed loop's exact linearisation and its frequency domain (poles,
   sensitivities, margins), in JAX;
-- `fsmc.tuning`: objectives, search, results, checkpoints, studies;
+- `fsmc.identification`: records and plant identification from them;
+- `fsmc.tuning`: objectives, search, results, checkpoints;
+- `fsmc.studies`: the TOML description of a system and of a tuning study;
 - `fsmc.viz` and `fsmc.app`: figures, the command line and its jobs.
 """
 
@@ -18,7 +23,9 @@ from fsmc.model.environment import Environment
 from fsmc.model.function_map import EQ26, FunctionMap
 from fsmc.model.gains import Gains, paper_gains
 from fsmc.model.plant import Plant, paper_plant
-from fsmc.model.scenario import Scenario, function_disturbance, paper_scenario
+from fsmc.model.scenario import Scenario, function_disturbance, paper_scenario, sine_scenario
+from fsmc import machines
+from fsmc.machines import Machine
 from fsmc.devices import use_all_cpu_cores
 from fsmc.model import references
 from fsmc.rollout import metrics
@@ -58,7 +65,7 @@ def __getattr__(name):
     raise AttributeError(f"module 'fsmc' has no attribute {name!r}")
 
 
-__all__ = ["baseline", "tune_pareto", "ParetoFront",
+__all__ = ["Machine", "machines", "sine_scenario", "baseline", "tune_pareto", "ParetoFront",
     "Controller", "Environment", "EQ26", "FunctionMap", "Gains", "Plant", "Scenario",
     "Trajectory", "function_disturbance", "metrics", "paper_gains", "paper_plant",
     "paper_scenario", "simulate", "evaluate", "sweep", "batch_gains", "tune",

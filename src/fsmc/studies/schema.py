@@ -2,18 +2,30 @@
 built from their TOML tables (one schema for `fsmc tune`, `fsmc sweep`, `fsmc reproduce`,
 `fsmc analyze` and `fsmc identify`).
 
-Every table and key is optional; absent ones keep the paper's values. Per-leg (or
-per-coordinate) values are a number or a list of three. Paths are relative to the study file.
+Every table and key is optional; absent ones keep the machine's values (default: the
+paper's). Per-axis (or per-coordinate) values are a number or a list of n, n the machine's
+number of axes. Paths are relative to the study file.
+
+    [machine]                  # a machine of the catalogue (fsmc.machines.names())
+    name = "gantry"            # default "paper"
+    axes = ["x1", "x2"]        # optional names of the axes (units: [machine] axis_units)
+    coordinates = ["position", "skew"]
 
     [plant]                    # any fsmc.Plant field, plus
     mass = [1579.1, 1737.0, 1421.2]   # kg (per leg)
     coulomb = 6.28             # N ...
     spread = 0.1               # tuning ensembles scale mass, friction, gravity by U(1-s, 1+s)
     file = "identified.toml"   # a [plant] table written by `fsmc identify` (keys here override it)
+                               # a mass list of another length than the machine's n describes
+                               # a machine of its own: n = len(mass), force_limit is needed,
+                               # the other fields default as in fsmc.Plant.create
+
+    [function_map]             # the role map (a machine of its own needs one unless n = 3)
+    matrix = [[0.5, 0.5], [1, -1]]   # (n, n), full rank
 
     [controller]               # any fsmc.Controller option
     estimator = "dob_function"
-    function_map = [[1, 1, 1], [1, -1, 0], [1, 0, -1]]
+    function_map = [[1, 1, 1], [1, -1, 0], [1, 0, -1]]   # the same as [function_map] matrix
 
     [scenario]
     dt = 1e-4                  # s
@@ -26,14 +38,14 @@ per-coordinate) values are a number or a list of three. Paths are relative to th
     kind = "sine"              #       min_jerk, or file; the keys of fsmc.references.<kind>
     amplitude = 2e-6
     frequency = 1.0            # rad/s
-    space = "legs"             # or "function": values per function coordinate
+    space = "legs"             # or "function": values per function coordinate ("axes" = "legs")
 
     [[scenario.disturbance]]   # any number of them, summed; default one white noise
     kind = "white"             # white (held Gaussian), step, or file
-    std = 2.0                  # N per leg (space = "legs") or m/s^2 per coordinate ("function")
+    std = 2.0                  # N per axis (space = "legs") or m/s^2 per coordinate ("function")
     hold_time = 1e-3           # s
 
-    [environment]              # a surface under the legs (absent: free motion)
+    [environment]              # a surface under the axes (absent: free motion)
     position = 2e-6            # m
     stiffness = 1e6            # N/m
     damping = 1e3              # N s/m
@@ -60,8 +72,10 @@ from fsmc.model.controller import Controller
 from fsmc.model.environment import MODES, Environment
 from fsmc.model.function_map import FunctionMap
 from fsmc.model.gains import DEFAULTS as GAIN_DEFAULTS
-from fsmc.model.gains import Gains, paper_gains
-from fsmc.model.plant import Plant, paper_plant
+from fsmc.model.gains import Gains
+from fsmc.model.plant import Plant
+from fsmc import machines as catalogue
+from fsmc.machines.machine import Machine, Name
 from fsmc.model.scenario import Scenario, function_disturbance, whole_samples
 
 REFERENCE_KINDS = {  # kind -> (builder, its keys with defaults)
@@ -79,13 +93,16 @@ DISTURBANCE_KINDS = {
     "file": dict(path=None),
     "none": dict(),
 }
-SPACES = ("legs", "function")
+SPACES = ("legs", "axes", "function")
 CONTROLLER_KEYS = ("estimator", "reaching", "saturation", "ideal_sensor", "smoothing",
                    "function_map", "force_sensor", "contact_threshold", "dob_discretisation")
 SCENARIO_KEYS = ("dt", "horizon", "n_sub", "q0", "qd0", "force_reference", "reference",
                  "disturbance")
 ENVIRONMENT_KEYS = ("position", "stiffness", "damping", "mode", "width")
-SYSTEM_KEYS = {"plant": None, "controller": CONTROLLER_KEYS, "scenario": SCENARIO_KEYS,
+MACHINE_KEYS = ("name", "axes", "coordinates", "axis_units", "coordinate_units")
+FUNCTION_MAP_KEYS = ("matrix",)
+SYSTEM_KEYS = {"machine": MACHINE_KEYS, "plant": None, "function_map": FUNCTION_MAP_KEYS,
+               "controller": CONTROLLER_KEYS, "scenario": SCENARIO_KEYS,
                "environment": ENVIRONMENT_KEYS, "gains": None}
 
 
@@ -119,13 +136,14 @@ def number(where: str, v, *, lo=None, lo_open=False, hi=None, hi_open=False) -> 
     return float(v)
 
 
-def per_leg(where: str, v, **bounds) -> list[float]:
-    """A number or a list of three numbers, as three floats."""
+def per_axis(where: str, v, n: int, **bounds) -> list[float]:
+    """A number or a list of n numbers, as n floats (n the machine's axes)."""
     vals = v if isinstance(v, list) else [v]
-    if len(vals) not in (1, 3):
-        raise ValueError(f"{where} must be a number or a list of 3 numbers, got {v!r}")
+    if len(vals) not in (1, n):
+        raise ValueError(f"{where} must be a number or a list of {n} numbers (the machine has "
+                         f"n = {n} axes), got {v!r}")
     out = [number(where, x, **bounds) for x in vals]
-    return out * 3 if len(out) == 1 else out
+    return out * n if len(out) == 1 else out
 
 
 def _path(where: str, v, base: Path) -> Path:
@@ -142,8 +160,35 @@ def _path(where: str, v, base: Path) -> Path:
 PLANT_BOUNDS = {"pos": dict(lo=0.0, lo_open=True), "nonneg": dict(lo=0.0), "any": {}}
 
 
-def plant_table(name: str, data: dict, base: Path) -> tuple[Plant, float]:
-    """The plant and the ensemble spread of a [plant] table."""
+def machine_table(name: str, data: dict) -> Machine:
+    """The catalogue machine a [machine] table names (default: the paper's)."""
+    _unknown(name, "machine", data, MACHINE_KEYS)
+    key = data.get("name", "paper")
+    try:
+        return catalogue.get(key)
+    except ValueError as err:
+        raise ValueError(f"{_where(name, 'machine', 'name')}: {err}") from None
+
+
+def _names(name: str, data: dict, key: str, n: int, old) -> tuple | None:
+    """[machine] axes / coordinates: a list of n names (units from ``<key>_units``)."""
+    unit_key = "axis_units" if key == "axes" else "coordinate_units"
+    if key not in data and unit_key not in data:
+        return None
+    names = data.get(key, [x.name for x in old] if old else [f"{key[:-1]} {i + 1}" for i in range(n)])
+    units = data.get(unit_key, [x.unit for x in old] if old else "m")
+    units = units if isinstance(units, list) else [units] * n
+    for what, vals in ((key, names), (unit_key, units)):
+        if (not isinstance(vals, list) or len(vals) != n
+                or not all(isinstance(x, str) and x for x in vals)):
+            raise ValueError(f"{_where(name, 'machine', what)} must be a list of {n} names (the "
+                             f"machine has n = {n} axes), got {vals!r}")
+    return tuple(Name(a, u) for a, u in zip(names, units))
+
+
+def plant_table(name: str, data: dict, base: Path, machine: Machine) -> tuple[Plant, float, bool]:
+    """The plant, the ensemble spread of a [plant] table and whether it describes a machine of
+    its own (a mass list of another length than ``machine``'s n)."""
     specs = Plant.specs()
     _unknown(name, "plant", data, tuple(specs) + ("spread", "file"))
     data = dict(data)
@@ -158,33 +203,68 @@ def plant_table(name: str, data: dict, base: Path) -> tuple[Plant, float]:
         data = {**sub, **data}
     spread = number(_where(name, "plant", "spread"), data.pop("spread", 0.1), lo=0.0, hi=1.0,
                     hi_open=True)
+    n = machine.n
+    mass = data.get("mass")
+    own = isinstance(mass, list) and len(mass) != n
+    if own:
+        n = len(mass)
+        if n < 1:
+            raise ValueError(f"{_where(name, 'plant', 'mass')} must list at least one axis mass")
+        per_axis(_where(name, "plant", "mass"), mass, n, **PLANT_BOUNDS["pos"])
+        if "force_limit" not in data:
+            raise ValueError(f"{_where(name, 'plant', 'mass')} lists {n} masses but the machine "
+                             f"{machine.name!r} has {machine.n} axes: a [plant] of a machine of its "
+                             "own needs plant.force_limit too")
     fields = {}
     for key, v in data.items():
         sp, where = specs[key], _where(name, "plant", key)
         bounds = PLANT_BOUNDS[sp.rule]
-        fields[key] = per_leg(where, v, **bounds) if sp.shape == (3,) else number(where, v, **bounds)
-    return paper_plant().replace(**fields), spread
+        fields[key] = per_axis(where, v, n, **bounds) if sp.per_axis else number(where, v, **bounds)
+    if own:
+        return Plant.create(**fields), spread, True
+    return machine.plant.replace(**fields), spread, False
+
+
+def _matrix(where: str, m, n: int | None) -> FunctionMap:
+    if (not isinstance(m, list) or not m or not all(isinstance(r, list) and len(r) == len(m)
+                                                    for r in m)):
+        size = f"an {n}x{n}" if n else "a square"
+        raise ValueError(f"{where} must be {size} matrix (a list of lists of numbers), got {m!r}")
+    for r in m:
+        for x in r:
+            number(where, x)
+    try:
+        fm = FunctionMap.linear(m)
+        if n is not None:
+            fm.check_size(n, "the plant")
+    except ValueError as err:
+        raise ValueError(f"{where}: {err}") from None
+    return fm
+
+
+def function_map_table(name: str, data: dict | None, n: int) -> FunctionMap | None:
+    """The role map of a [function_map] table (None without one)."""
+    if data is None:
+        return None
+    _unknown(name, "function_map", data, FUNCTION_MAP_KEYS)
+    if "matrix" not in data:
+        raise ValueError(f"{name}: [function_map] needs a matrix = [[...], ...] ({n}x{n})")
+    return _matrix(_where(name, "function_map", "matrix"), data["matrix"], n)
 
 
 # --- controller ----------------------------------------------------------------------------
 
 
-def controller_table(name: str, data: dict) -> Controller:
+def controller_table(name: str, data: dict, function_map: FunctionMap, n: int) -> Controller:
+    """The controller of a [controller] table, on ``function_map`` unless the table gives its
+    own ``function_map`` matrix."""
     _unknown(name, "controller", data, CONTROLLER_KEYS)
     kw = dict(data)
     if "function_map" in kw:
-        m = kw["function_map"]
-        if (not isinstance(m, list) or len(m) != 3
-                or not all(isinstance(r, list) and len(r) == 3 for r in m)):
-            raise ValueError(f"{_where(name, 'controller', 'function_map')} must be a 3x3 matrix "
-                             f"(a list of three lists of three numbers), got {m!r}")
-        for r in m:
-            for x in r:
-                number(_where(name, "controller", "function_map"), x)
-        try:
-            kw["function_map"] = FunctionMap.linear(m)
-        except ValueError as err:
-            raise ValueError(f"{_where(name, 'controller', 'function_map')}: {err}") from None
+        kw["function_map"] = _matrix(_where(name, "controller", "function_map"),
+                                     kw["function_map"], n)
+    else:
+        kw["function_map"] = function_map
     for key, v in kw.items():  # one key at a time, so that the error names it
         try:
             Controller(**{key: v})
@@ -199,7 +279,7 @@ def controller_table(name: str, data: dict) -> Controller:
 # --- scenario ------------------------------------------------------------------------------
 
 
-def _reference(name: str, data: dict, horizon: float, dt: float, fm, base: Path):
+def _reference(name: str, data: dict, horizon: float, dt: float, fm, base: Path, n_axes: int):
     where = f"{name}: scenario.reference"
     data = dict(data)
     kind = choice(f"{where}.kind", data.pop("kind", "sine"), REFERENCE_KINDS)
@@ -211,11 +291,14 @@ def _reference(name: str, data: dict, horizon: float, dt: float, fm, base: Path)
 
         rec = read_record(_path(f"{where}.path", data.get("path"), base), dt=dt)
         if "q_ref" not in rec:
-            raise ValueError(f"{where}.path: the record has no q_ref columns (q_ref1..q_ref3)")
+            raise ValueError(f"{where}.path: the record has no q_ref columns (q_ref1..q_refn)")
         if rec["n"] != round(horizon / dt):
             raise ValueError(f"{where}.path: the record has {rec['n']} samples, the horizon "
                              f"{horizon!r} s needs {round(horizon / dt)}")
         q = rec["q_ref"]
+        if q.shape[1] != n_axes:
+            raise ValueError(f"{where}.path: the record has {q.shape[1]} q_ref columns but the "
+                             f"machine has n = {n_axes} axes")
         qd = rec.get("qd_ref")
         qdd = rec.get("qdd_ref")
         ref = None if qd is None or qdd is None else references.Reference(q, qd, qdd)
@@ -231,7 +314,7 @@ def _reference(name: str, data: dict, horizon: float, dt: float, fm, base: Path)
             else:
                 number(f"{where}.{k}", v)
         try:
-            ref = build(horizon, dt, **kw)
+            ref = build(horizon, dt, **kw, n=n_axes)
         except ValueError as err:
             raise ValueError(f"{where} ({kind}): {err}") from None
     if space == "function":
@@ -244,9 +327,10 @@ def _reference(name: str, data: dict, horizon: float, dt: float, fm, base: Path)
 
 
 def _disturbances(name: str, data, n: int, dt: float, plant: Plant, fm, base: Path):
-    """(deterministic f_dis (N, 3), white-noise std, hold samples, mix (3, 3))."""
+    """(deterministic f_dis (N, n), white-noise std, hold samples, mix (n, n))."""
     items = data if isinstance(data, list) else [data]
-    f_dis = np.zeros((n, 3))
+    axes = plant.n
+    f_dis = np.zeros((n, axes))
     white = None
     for i, d in enumerate(items):
         where = f"{name}: scenario.disturbance" + (f"[{i}]" if isinstance(data, list) else "")
@@ -262,7 +346,7 @@ def _disturbances(name: str, data, n: int, dt: float, plant: Plant, fm, base: Pa
         if kind == "white":
             if white is not None:
                 raise ValueError(f"{where}: only one white-noise disturbance per scenario")
-            std = per_leg(f"{where}.std", kw["std"], lo=0.0)
+            std = per_axis(f"{where}.std", kw["std"], axes, lo=0.0)
             hold_t = number(f"{where}.hold_time", kw["hold_time"], lo=0.0, lo_open=True)
             hold = hold_t / dt
             if abs(hold - round(hold)) > 1e-6 * max(1.0, hold) or round(hold) < 1:
@@ -273,18 +357,18 @@ def _disturbances(name: str, data, n: int, dt: float, plant: Plant, fm, base: Pa
             mix = to_force(np.diag(std)).T if space == "function" else np.diag(std)
             white = (1.0, int(round(hold)), mix)
         elif kind == "step":
-            mag = per_leg(f"{where}.magnitude", kw["magnitude"])
+            mag = per_axis(f"{where}.magnitude", kw["magnitude"], axes)
             t0 = number(f"{where}.time", kw["time"], lo=0.0)
             f_dis[int(math.ceil(t0 / dt - 1e-9)):] += to_force(np.asarray(mag))
         elif kind == "file":
             from fsmc.identification.records import read_record
 
             rec = read_record(_path(f"{where}.path", kw["path"], base), dt=dt)
-            if "f_dis" not in rec or rec["n"] != n:
-                raise ValueError(f"{where}.path: needs f_dis1..f_dis3 columns of {n} samples")
+            if "f_dis" not in rec or rec["n"] != n or rec["f_dis"].shape[1] != axes:
+                raise ValueError(f"{where}.path: needs f_dis1..f_dis{axes} columns of {n} samples")
             f_dis += to_force(rec["f_dis"])
     if white is None:
-        white = (0.0, 1, np.eye(3))
+        white = (0.0, 1, np.eye(axes))
     return f_dis, white
 
 
@@ -302,11 +386,13 @@ def scenario_table(name: str, data: dict, plant: Plant, controller: Controller,
     if isinstance(n_sub, bool) or not isinstance(n_sub, int) or not 1 <= n_sub <= 1000:
         raise ValueError(f"{w('n_sub')} must be an integer in 1..1000, got {n_sub!r}")
     fm = controller.function_map
-    ref = _reference(name, data.get("reference", {}), horizon, dt, fm, base)
+    ref = _reference(name, data.get("reference", {}), horizon, dt, fm, base, plant.n)
     f_dis, (std, hold, mix) = _disturbances(name, data.get("disturbance", {}), n, dt, plant, fm, base)
-    f_ref = np.zeros((n, 3)) + per_leg(w("force_reference"), data.get("force_reference", 0.0))
-    q0 = per_leg(w("q0"), data["q0"]) if "q0" in data else None
-    qd0 = per_leg(w("qd0"), data["qd0"]) if "qd0" in data else None
+    axes = plant.n
+    f_ref = np.zeros((n, axes)) + per_axis(w("force_reference"), data.get("force_reference", 0.0),
+                                           axes)
+    q0 = per_axis(w("q0"), data["q0"], axes) if "q0" in data else None
+    qd0 = per_axis(w("qd0"), data["qd0"], axes) if "qd0" in data else None
     sc = Scenario.from_reference(ref, dt, f_dis=f_dis, f_ref=f_ref, n_sub=n_sub, q0=q0, qd0=qd0)
     return sc.replace(dis_std=std, dis_mix=mix, dis_hold=hold)
 
@@ -314,16 +400,16 @@ def scenario_table(name: str, data: dict, plant: Plant, controller: Controller,
 # --- environment and gains -----------------------------------------------------------------
 
 
-def environment_table(name: str, data: dict | None) -> Environment | None:
+def environment_table(name: str, data: dict | None, n: int) -> Environment | None:
     if data is None:
         return None
     _unknown(name, "environment", data, ENVIRONMENT_KEYS)
     w = lambda k: _where(name, "environment", k)
     mode = choice(w("mode"), data.get("mode", "exact"), MODES)
     return Environment.create(
-        position=per_leg(w("position"), data.get("position", 0.0)),
-        stiffness=per_leg(w("stiffness"), data.get("stiffness", 1e6), lo=0.0),
-        damping=per_leg(w("damping"), data.get("damping", 0.0), lo=0.0),
+        position=per_axis(w("position"), data.get("position", 0.0), n),
+        stiffness=per_axis(w("stiffness"), data.get("stiffness", 1e6), n, lo=0.0),
+        damping=per_axis(w("damping"), data.get("damping", 0.0), n, lo=0.0),
         mode=mode, width=number(w("width"), data.get("width", 1e-9), lo=0.0, lo_open=True))
 
 
@@ -331,10 +417,11 @@ GAIN_BOUNDS = {"pos": dict(lo=0.0, lo_open=True), "nonneg": dict(lo=0.0),
                "unit": dict(lo=0.0, hi=1.0, hi_open=True), "any": {}}
 
 
-def gains_table(name: str, data: dict, base: Path) -> Gains:
+def gains_table(name: str, data: dict, base: Path, gains: Gains) -> Gains:
+    """Start gains: ``gains`` (the machine's defaults) with the table's keys or file."""
     _unknown(name, "gains", data, tuple(GAIN_DEFAULTS) + ("file",))
     data = dict(data)
-    gains = paper_gains()
+    n = gains.n
     if "file" in data:
         from fsmc.tuning.result import load_gains
 
@@ -343,19 +430,48 @@ def gains_table(name: str, data: dict, base: Path) -> Gains:
             gains = load_gains(p)
         except ValueError as err:
             raise ValueError(f"{_where(name, 'gains', 'file')}: {err}") from None
+        if gains.n != n:
+            raise ValueError(f"{_where(name, 'gains', 'file')}: the gains have n = {gains.n} "
+                             f"coordinates but the machine has n = {n} axes")
     specs = Gains.specs()
-    fields = {k: per_leg(_where(name, "gains", k), v, **GAIN_BOUNDS[specs[k].rule])
+    fields = {k: per_axis(_where(name, "gains", k), v, n, **GAIN_BOUNDS[specs[k].rule])
               for k, v in data.items()}
     return gains.replace(**fields)
 
 
 def system(name: str, data: dict, base: Path):
-    """``(plant, spread, controller, scenario, environment, gains)`` of a study's tables."""
-    plant, spread = plant_table(name, data.get("plant", {}), base)
-    controller = controller_table(name, data.get("controller", {}))
-    scenario = scenario_table(name, data.get("scenario", {}), plant, controller, base)
-    environment = environment_table(name, data.get("environment"))
-    gains = gains_table(name, data.get("gains", {}), base)
+    """``(plant, spread, controller, scenario, environment, gains, machine)`` of a study's
+    tables; ``machine`` is the `fsmc.Machine` they describe (names, units, defaults)."""
+    mt = data.get("machine", {})
+    machine = machine_table(name, mt)
+    plant, spread, own = plant_table(name, data.get("plant", {}), base, machine)
+    n = plant.n
+    fm = function_map_table(name, data.get("function_map"), n)
+    ct = data.get("controller", {})
+    if fm is None and not (isinstance(ct, dict) and "function_map" in ct):
+        if own and n != 3:
+            raise ValueError(f"{name}: a machine of its own with n = {n} axes needs a role map: "
+                             f"[function_map] matrix = an {n}x{n} matrix")
+        fm = machine.function_map if not own else catalogue.get("paper").function_map
+    controller = controller_table(name, data.get("controller", {}), fm, n)
+    if "scenario" in data or own or machine.name == "paper":
+        # the paper's study scenario is the [scenario] table's defaults (1 s of eq. 26's sine)
+        scenario = scenario_table(name, data.get("scenario", {}), plant, controller, base)
+    else:
+        scenario = machine.scenario
+    environment = environment_table(name, data.get("environment"), n)
+    gains = gains_table(name, data.get("gains", {}), base,
+                        Gains.create(n) if own else machine.gains)
     if not controller.function_map.is_linear:
         controller.function_map.check_rank_at(scenario.q0)
-    return plant, spread, controller, scenario, environment, gains
+    axes = _names(name, mt, "axes", n, None if own else machine.axes)
+    coords = _names(name, mt, "coordinates", n, None if own else machine.coordinates)
+    if own:
+        machine = Machine(name="custom", plant=plant, function_map=controller.function_map,
+                          gains=gains, scenario=scenario, axes=axes, coordinates=coords,
+                          source=f"described by {name}")
+    else:
+        machine = machine.replace(plant=plant, function_map=controller.function_map, gains=gains,
+                                  scenario=scenario, axes=axes or machine.axes,
+                                  coordinates=coords or machine.coordinates)
+    return plant, spread, controller, scenario, environment, gains, machine

@@ -92,7 +92,7 @@ def _tune_schema():
 # table -> key -> (default, allowed python types, check or None)
 SCHEMA: dict[str, dict[str, tuple[Any, tuple, Any]]] = {"tune": _tune_schema()}
 
-SYSTEM_TABLES = ("plant", "controller", "scenario", "environment", "gains")
+SYSTEM_TABLES = ("machine", "plant", "function_map", "controller", "scenario", "environment", "gains")
 # command-line overrides -> (table, key)
 OVERRIDES = {"steps": ("tune", "steps"), "horizon": ("scenario", "horizon"),
              "seed": ("tune", "seed"), "simulations": ("tune", "simulations"),
@@ -131,7 +131,7 @@ class Study:
     name: str
     values: dict
     tables: dict
-    built: tuple  # (plant, spread, controller, scenario, environment, gains0)
+    built: tuple  # (plant, spread, controller, scenario, environment, gains0, machine)
 
     def plant(self):
         return self.built[0]
@@ -151,6 +151,10 @@ class Study:
 
     def gains0(self):
         return self.built[5]
+
+    def machine(self):
+        """The `fsmc.Machine` the study describes (its names and units too)."""
+        return self.built[6]
 
     def settings(self) -> dict:
         """Everything the study fixes, as plain data (for reports and resume checks)."""

@@ -46,7 +46,8 @@ def perturb_plant(plant: Plant, key: jax.Array, spread: float) -> Plant:
         return plant
     keys = jax.random.split(key, len(SPREAD_FIELDS))
     return plant.replace(**{
-        f: getattr(plant, f) * jax.random.uniform(k, (3,), plant.mass.dtype, 1 - spread, 1 + spread)
+        f: getattr(plant, f) * jax.random.uniform(k, jnp.shape(plant.mass)[-1:], plant.mass.dtype,
+                                                  1 - spread, 1 + spread)
         for f, k in zip(SPREAD_FIELDS, keys)
     })
 
@@ -101,7 +102,7 @@ class Problem:
     """The pure, jitted pieces of a tuning problem and its counted evaluations.
 
     Every evaluation is one leg-first rollout of a batch: B gain sets against E members
-    (gains (B, 1, 3), member plants (1, E, 3), keys (1, E)), or M gain sets paired with M
+    (gains (B, 1, n), member plants (1, E, n), keys (1, E)), or M gain sets paired with M
     members (the zeroth-order directions)."""
 
     def __init__(self, plant: Plant, space: Space, scenario: Scenario, controller: Controller,

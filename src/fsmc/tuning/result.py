@@ -1,10 +1,10 @@
 """The outcome of a tuning run, and gains files: save and load them.
 
 `TuneResult.save(path)` writes JSON (``"format": "fsmc.TuneResult/1"``, arrays as lists,
-gains as ``{field: [3 values]}``); `load_result` reads it back to an equal object.
+gains as ``{field: [n values]}``); `load_result` reads it back to an equal object.
 `load_gains` reads gains from any file the project writes or reads: a saved result, the
 ``result.json`` of ``fsmc tune``, a study or gains TOML (its ``[gains]`` table), or a JSON or
-TOML mapping ``{field: number or [3 numbers]}``.
+TOML mapping ``{field: number or [n numbers]}``.
 
 Example:
     >>> res.save("tuned.json")
@@ -25,6 +25,8 @@ import numpy as np
 
 from fsmc.model.gains import DEFAULTS, Gains, paper_gains
 
+PAPER_COORDINATES = 3  # n of a gains mapping whose values are all numbers (the paper's machine)
+
 FORMAT = "fsmc.TuneResult/2"
 GAINS_FORMAT = "fsmc.Gains/1"
 
@@ -35,7 +37,7 @@ class TuneResult:
 
     gains: the tuned gains. history: the best training loss (log risk) so far after each
     batch of rollouts, at ``history_simulations`` simulations spent. gains_history: field ->
-    (len(history), 3) the incumbent gains at those points (CMA mean, gradient iterate).
+    (len(history), n) the incumbent gains at those points (CMA mean, gradient iterate).
     holdout_before / holdout_after: held-out mean metrics of ``gains0`` and of ``gains`` (and
     ``objective``, the risk-reduced objective; ``diverged``). simulations: rollouts spent
     (gradient rollouts count 3). selected: the candidate that won. stages: what each stage
@@ -61,7 +63,7 @@ class TuneResult:
         """A JSON-ready dict (`load_result` reads it back)."""
         out = {"format": FORMAT}
         for f in dataclasses.fields(self):
-            out[f.name] = _encode(getattr(self, f.name))
+            out[f.name] = encode_value(getattr(self, f.name))
         return out
 
     def save(self, path) -> Path:
@@ -79,22 +81,22 @@ class TuneResult:
         return _same(self.to_dict(), other.to_dict())
 
 
-def _encode(v):
+def encode_value(v):
     if isinstance(v, Gains):
         return {"__gains__": gains_dict(v)}
     if isinstance(v, np.ndarray) or hasattr(v, "shape"):
         a = np.asarray(v)
         return {"__array__": a.tolist(), "dtype": a.dtype.name, "shape": list(a.shape)}
     if isinstance(v, dict):
-        return {str(k): _encode(x) for k, x in v.items()}
+        return {str(k): encode_value(x) for k, x in v.items()}
     if isinstance(v, (tuple, list)):
-        return [_encode(x) for x in v]
+        return [encode_value(x) for x in v]
     if isinstance(v, (np.integer, np.floating, np.bool_)):
         return v.item()
     return v
 
 
-def _decode(v, where: str):
+def decode_value(v, where: str):
     if isinstance(v, dict) and "__gains__" in v:
         return gains_from_mapping(v["__gains__"], where)
     if isinstance(v, dict) and "__array__" in v:
@@ -104,9 +106,9 @@ def _decode(v, where: str):
         except (TypeError, ValueError) as err:
             raise ValueError(f"{where}: not an array ({err})") from None
     if isinstance(v, dict):
-        return {k: _decode(x, f"{where}.{k}") for k, x in v.items()}
+        return {k: decode_value(x, f"{where}.{k}") for k, x in v.items()}
     if isinstance(v, list):
-        return [_decode(x, where) for x in v]
+        return [decode_value(x, where) for x in v]
     return v
 
 
@@ -144,7 +146,7 @@ def result_from_dict(data, path: str = "result") -> TuneResult:
     missing = [n for n in names if n not in data]
     if missing:
         raise ValueError(f"{path}: field {missing[0]!r} is missing")
-    kw = {n: _decode(data[n], f"{path}: {n}") for n in names}
+    kw = {n: decode_value(data[n], f"{path}: {n}") for n in names}
     kw["params"], kw["selected"] = tuple(kw["params"]), tuple(kw["selected"])
     kw["warnings"] = tuple(kw["warnings"])
     if not isinstance(kw["simulations"], int) or kw["simulations"] < 0:
@@ -168,9 +170,10 @@ def gains_dict(gains: Gains) -> dict[str, list[float]]:
     return {f: [float(v) for v in np.asarray(getattr(gains, f))] for f in gains.specs()}
 
 
-def gains_from_mapping(mapping, where: str = "gains") -> Gains:
-    """Gains from ``{field: number or [3 numbers]}`` (missing fields keep the paper's values);
-    unknown fields and bad values are errors naming them."""
+def gains_from_mapping(mapping, where: str = "gains", n: int | None = None) -> Gains:
+    """Gains from ``{field: number or [n numbers]}`` (missing fields keep the defaults of
+    `fsmc.Gains.create`); n is ``n``, else the length of the lists, else 3 (the paper's
+    coordinates); unknown fields and bad values are errors naming them."""
     if not isinstance(mapping, dict):
         raise ValueError(f"{where} must be a mapping of gain fields, got {type(mapping).__name__}")
     unknown = sorted(set(mapping) - set(DEFAULTS))
@@ -178,14 +181,18 @@ def gains_from_mapping(mapping, where: str = "gains") -> Gains:
         raise ValueError(f"{where}: unknown gain field {unknown[0]!r}; fields are {sorted(DEFAULTS)}")
     from fsmc.rollout.validate import check_gains
 
+    lengths = {k: len(v) for k, v in mapping.items() if isinstance(v, list) and len(v) != 1}
+    if n is None:
+        n = next(iter(lengths.values()), PAPER_COORDINATES)
     fields = {}
     for k, v in mapping.items():
         vals = v if isinstance(v, list) else [v]
-        if len(vals) not in (1, 3) or not all(
+        if len(vals) not in (1, n) or not all(
                 isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in vals):
-            raise ValueError(f"{where}.{k} must be a finite number or a list of 3, got {v!r}")
-        fields[k] = vals * 3 if len(vals) == 1 else vals
-    gains = paper_gains().replace(**fields)
+            raise ValueError(f"{where}.{k} must be a finite number or a list of {n} (the gains "
+                             f"have n = {n} coordinates: {lengths}), got {v!r}")
+        fields[k] = vals * n if len(vals) == 1 else vals
+    gains = Gains.create(n).replace(**fields)
     try:
         check_gains(gains)
     except ValueError as err:

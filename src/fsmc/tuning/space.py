@@ -8,7 +8,7 @@ maps to logit(alpha0) +- 1).
 
 ``params`` names the tuned gains. A sequence of names tunes each as one value *shared* by the
 three function coordinates (z, theta_x, theta_y); a mapping ``{"C": "shared", "g":
-"per_coordinate"}`` chooses per gain (``per_coordinate``: three values, d grows by 3).
+"per_coordinate"}`` chooses per gain (``per_coordinate``: n values, d grows by n).
 
 Example:
     >>> sp = Space.of(fsmc.paper_gains(), {"C": "per_coordinate", "D": "shared"})
@@ -97,7 +97,8 @@ class Space:
 
     @property
     def widths(self) -> tuple[int, ...]:
-        return tuple(3 if m == "per_coordinate" else 1 for _, m in self.params)
+        n = self.gains0.n
+        return tuple(n if m == "per_coordinate" else 1 for _, m in self.params)
 
     @property
     def d(self) -> int:
@@ -107,7 +108,7 @@ class Space:
     def labels(self) -> tuple[str, ...]:
         out = []
         for (p, _), w in zip(self.params, self.widths):
-            out += [p] if w == 1 else [f"{p}[{i}]" for i in range(3)]
+            out += [p] if w == 1 else [f"{p}[{i}]" for i in range(w)]
         return tuple(out)
 
     def _start(self, p: str) -> np.ndarray:
@@ -120,7 +121,7 @@ class Space:
     def gains(self, u, gains0: Gains | None = None) -> Gains:
         """Gains of one point ``u`` (d,), jit/vmap-able (vmap for a batch), around ``gains0``
         (default: the space's; pass it as a traced argument to share one compiled function
-        between start gains). A shared gain scales its three start values by one factor
+        between start gains). A shared gain scales its n start values by one factor
         (their ratios are kept)."""
         g0 = self.gains0 if gains0 is None else gains0
         u = jnp.asarray(u)
@@ -137,9 +138,9 @@ class Space:
         """The point of ``gains`` (a shared gain: the mean of its coordinates' offsets); may
         lie outside [0, 1] when the gains are outside the box."""
         u = []
-        for (p, _), w in zip(self.params, self.widths):
+        for (p, m), w in zip(self.params, self.widths):
             off = _np_unconstrained(p, getattr(gains, p)) - self._start(p)
-            off = off if w == 3 else np.array([np.mean(off)])
+            off = off if m == "per_coordinate" else np.array([np.mean(off)])
             u += list(0.5 + 0.5 * off / self._half(p))
         return np.asarray(u)
 
