@@ -84,7 +84,9 @@ def test_closed_loop_replay_recovers_the_masses():
 
 
 @pytest.mark.parametrize("text, match", [
-    ("t,q1,q2\n0,1,2\n", "'q3' is missing"),
+    ("t,q1,q3\n0,1,2\n", r"'q2' is missing \(q1..q3 go together\)"),
+    ("t,q1,q2,q3,F1,F2\n0,0,0,0,1,1\n", r"different numbers of axes: q1..q3 \(3\), F1..F2 \(2\)"),
+    ("t,q1,q2\n0,1,2\n", "1 rows; a record needs at least 3 samples"),
     ("t,q1,q2,q3,F1,F2,F3\n0,0,0,0,1,1,1\n1e-4,0,x,0,1,1,1\n2e-4,0,0,0,1,1,1\n",
      "column 'q2', row 3: 'x' is not a number"),
     ("t,q1,q2,q3\n0,0,0,0\n1e-4,0,0,0\n3e-4,0,0,0\n4e-4,0,0,0\n", "row 4: sample times must be equally"),
@@ -110,9 +112,11 @@ def test_records_round_trip_csv_and_npz(tmp_path):
         assert rec["dt"] == pytest.approx(2e-4) and rec["n"] == 20
         for k in sig:
             np.testing.assert_array_equal(rec[k], sig[k])
-    np.savez(tmp_path / "a.npz", q_meas=np.zeros((5, 2)))
-    with pytest.raises(ValueError, match=r"'q_meas' must have shape \(N, 3\)"):
+    np.savez(tmp_path / "a.npz", q_meas=np.zeros(5))
+    with pytest.raises(ValueError, match=r"'q_meas' must have shape \(N, n\)"):
         read_record(tmp_path / "a.npz", dt=1e-4)
+    np.savez(tmp_path / "b.npz", q_meas=np.zeros((5, 2)))
+    assert read_record(tmp_path / "b.npz", dt=1e-4)["axes"] == 2
 
 
 def test_references_have_their_exact_derivatives():
@@ -134,8 +138,9 @@ def test_references_have_their_exact_derivatives():
     np.testing.assert_allclose(mj.qd[[0, -1]], 0.0, atol=1e-15)
     st = references.step(0.01, 1e-4, [1e-6, 0, 0], time=0.005)
     assert st.q[49, 0] == 0.0 and st.q[50, 0] == 1e-6
-    with pytest.raises(ValueError, match="amplitude"):
-        references.sine(0.01, 1e-4, [1.0, 2.0])
+    assert references.sine(0.01, 1e-4, [1.0, 2.0]).q.shape == (100, 2)  # two axes
+    with pytest.raises(ValueError, match="amplitude must be a finite number or 3 of them"):
+        references.sine(0.01, 1e-4, [1.0, 2.0], n=3)
     with pytest.raises(ValueError, match="horizon"):
         references.sine(1.5e-4, 1e-4)
 
@@ -228,7 +233,7 @@ def test_a_study_describes_another_machine(tmp_path):
 @pytest.mark.parametrize("text, match", [
     ("[plant]\nmass = -1.0\n", "plant.mass must be > 0"),
     ("[plant]\nmas = 1.0\n", "unknown key plant.mas"),
-    ("[plant]\nmass = [1.0, 2.0]\n", "plant.mass must be a number or a list of 3"),
+    ("[plant]\nmass = [1.0, 2.0]\n", "plant.mass lists 2 masses but the machine 'paper' has 3"),
     ("[plant]\nspread = 1.0\n", "plant.spread must be < 1"),
     ("[plant]\nfile = 'nope.toml'\n", "plant.file: file .* does not exist"),
     ("[controller]\nfunction_map = [[1, 1, 1], [1, 1, 1], [1, 0, -1]]\n", "has rank 2"),

@@ -188,8 +188,8 @@ def _add_identify(subparsers) -> None:
     p = subparsers.add_parser(
         "identify",
         help="fit the plant to a recorded run: plant.toml, identify.json and fit figures",
-        description="Fit masses, friction and gravity load of the legs to a recorded run (CSV "
-        "or NPZ with columns t, q1..q3 [m], F1..F3 [N]; see fsmc.identification.records) by replaying the "
+        description="Fit masses, friction and gravity load of the axes to a recorded run (CSV "
+        "or NPZ with columns t, q1..qn [m], F1..Fn [N]; see fsmc.identification.records) by replaying the "
         "recorded forces through the plant model; write the plant as a study fragment.")
     p.add_argument("data", nargs="?", default=None, metavar="DATA",
                    help="the record (default: the example shipped with fsmc, a stage that is "
@@ -218,7 +218,7 @@ def _run_identify(args) -> int:
         args.parser.error(str(err))
     rms = ", ".join(f"{1e9 * v:.3g}" for v in r["validation_rms_m"] if v is not None)
     print(f"fitted {', '.join(r['params'])} to {data} in {r['wall_time_s']:.1f} s "
-          f"(held-out residual RMS {rms or 'n/a'} nm per leg)")
+          f"(held-out residual RMS {rms or 'n/a'} nm per axis)")
     print(f"wrote {len(r['files'])} files to {args.out}")
     return 0
 
@@ -235,7 +235,28 @@ def _add_analyze(subparsers) -> None:
     analyze.add_parser(subparsers)
 
 
-SUBCOMMANDS = (_add_reproduce, _add_tune, _add_sweep, _add_identify, _add_analyze, _add_bench)
+def _add_machines(subparsers) -> None:
+    p = subparsers.add_parser(
+        "machines", help="list the catalogue of machines (a study selects one: [machine] name)",
+        description="The shipped machines: their number of axes, axes and function coordinates "
+        "with units, and where their numbers come from.")
+    p.set_defaults(func=_run_machines, parser=p)
+
+
+def _run_machines(args) -> int:
+    from fsmc import machines
+
+    for name in machines.names():
+        m = machines.get(name)
+        print(f"{name} (n = {m.n})")
+        print(f"  axes:        {', '.join(a.label for a in m.axes)}")
+        print(f"  coordinates: {', '.join(c.label for c in m.coordinates)}")
+        print(f"  source:      {m.source}")
+    return 0
+
+
+SUBCOMMANDS = (_add_reproduce, _add_tune, _add_sweep, _add_identify, _add_analyze, _add_bench,
+               _add_machines)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -2,7 +2,8 @@
 
 Two replays (`identify(..., mode=...)`):
 
-- ``"open_loop"`` (default): the recorded leg forces drive the plant model (eq. 1, RK4, ZOH)
+- ``"open_loop"`` (default): the recorded axis forces drive the plant model (eq. 1, RK4, ZOH,
+  through the axis interface `fsmc.model.axes.RIGID`, the one the closed loop integrates)
   and its positions are compared with the recorded ones. A double integrator drifts when
   replayed open loop, so the record is cut into segments (multiple shooting): each segment
   starts from its own position and velocity, fitted with the plant parameters.
@@ -20,7 +21,10 @@ The last ``holdout`` fraction of the record is left out of the fit and reported 
 Uncertainty: the Gauss-Newton covariance ``s^2 (J^T J)^-1`` of the plant parameters (the
 segment states marginalised), with ``s^2`` the residual variance, inflated by the residuals'
 integrated autocorrelation time (so that correlated quantisation error does not pass for
-independent samples). Reported as one standard deviation per parameter and leg.
+independent samples). Reported as one standard deviation per parameter and axis.
+
+Any number of axes n >= 1: n is the plant's (``plant0.n``), and every signal of the record
+must have n columns (`fsmc.identification.records.read_record` reads records of any n).
 
 Example:
     >>> rec = fsmc.identification.records.read_record("run.csv")
@@ -39,41 +43,71 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fsmc.model import plant as plantmod
+from fsmc.model import axes as axesmod
 from fsmc.model.controller import Controller
 from fsmc.model.gains import Gains
 from fsmc.model.plant import Plant
 from fsmc.model.scenario import Scenario
+from fsmc.rollout.validate import check_plant
 
-PARAMS = ("mass", "viscous", "coulomb", "gravity_load")  # per-leg fields that can be fitted
-LINEAR = ("gravity_load",)  # fitted as an offset (may be of either sign); the rest in log
+AXIS = axesmod.RIGID  # the axis dynamics the open-loop replay integrates
+# the per-axis plant fields that can be fitted: the ones the axis's dynamics declare
+# (mass, viscous, coulomb, gravity_load for the rigid axis)
+PARAMS = tuple(p for p in AXIS.params if Plant.specs()[p].per_axis)
+# fitted as an offset (a field whose rule allows either sign: the gravity load); the rest in log
+LINEAR = tuple(p for p in PARAMS if Plant.specs()[p].rule == "any")
 MODES = ("open_loop", "closed_loop")
 FORMAT = "fsmc.Identification/1"
 
 
+# --- JSON codec of the report's arrays ------------------------------------------------------
+# The same form as a saved tuning result's arrays (``{"__array__", "dtype", "shape"}``), so
+# reports written before keep reading.
+
+
+def _encode_array(v) -> dict:
+    a = np.asarray(v)
+    return {"__array__": a.tolist(), "dtype": a.dtype.name, "shape": list(a.shape)}
+
+
+def _decode_array(v, where: str) -> np.ndarray:
+    if not isinstance(v, dict) or "__array__" not in v:
+        raise ValueError(f"{where}: not an array")
+    try:
+        a = np.asarray(v["__array__"], dtype=np.dtype(v.get("dtype", "float64")))
+        return a.reshape(v.get("shape", a.shape))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{where}: not an array ({err})") from None
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Identification:
-    """What `identify` found: the fitted plant, one standard deviation of each fitted field
-    (per leg), residual RMS per leg [m] on the fitted and the held-out part, and the fit's
-    course."""
+    """What `identify` found: the fitted plant (n axes), one standard deviation of each
+    fitted field (per axis), residual RMS per axis [m] on the fitted and the held-out part,
+    and the fit's course."""
 
     plant: Plant
     params: tuple[str, ...]
-    std: dict  # field -> (3,) one standard deviation, in the field's unit
-    residual_rms: np.ndarray  # (3,) m, fitted part
-    validation_rms: np.ndarray  # (3,) m, held-out part (nan without a held-out part)
+    std: dict  # field -> (n,) one standard deviation, in the field's unit
+    residual_rms: np.ndarray  # (n,) m, fitted part
+    validation_rms: np.ndarray  # (n,) m, held-out part (nan without a held-out part)
     mode: str
     iterations: int
     converged: bool
     history: np.ndarray  # residual RMS [m] per iteration
     samples: tuple  # (fitted, held out)
     autocorrelation_time: float
-    simulated: np.ndarray | None = None  # (N, 3) m, the model's positions (per segment in open loop)
-    covariance: np.ndarray | None = None  # (P*3, P*3) of the normalised parameters (`to_normalised`)
+    simulated: np.ndarray | None = None  # (N, n) m, the model's positions (per segment in open loop)
+    covariance: np.ndarray | None = None  # (P*n, P*n) of the normalised parameters (`to_normalised`)
     plant0: Plant | None = None  # the start (it defines the normalisation)
 
+    @property
+    def n(self) -> int:
+        """The number of axes."""
+        return int(np.shape(self.plant.mass)[-1])
+
     def to_normalised(self, plant: Plant) -> np.ndarray:
-        """The normalised parameters (P*3,) of ``plant``'s fitted fields (log ratios to the
+        """The normalised parameters (P*n,) of ``plant``'s fitted fields (log ratios to the
         start plant, or offsets over their scale), in which `covariance` is expressed."""
         out = []
         for p in self.params:
@@ -83,16 +117,14 @@ class Identification:
 
     def mahalanobis(self, plant: Plant) -> float:
         """Squared Mahalanobis distance of ``plant``'s fitted fields from the estimate: about
-        chi-squared with P*3 degrees of freedom if ``plant`` is the truth."""
+        chi-squared with P*n degrees of freedom if ``plant`` is the truth."""
         d = self.to_normalised(plant) - self.to_normalised(self.plant)
         return float(d @ np.linalg.pinv(self.covariance) @ d)
 
     def report(self) -> dict:
         """A JSON-ready report (``"format"`` versioned; `load_identification` reads it)."""
-        from fsmc.tuning.result import _encode
-
-        return {"format": FORMAT, "mode": self.mode, "params": list(self.params),
-                "plant": {f: _encode(getattr(self.plant, f)) for f in Plant.specs()},
+        return {"format": FORMAT, "mode": self.mode, "params": list(self.params), "axes": self.n,
+                "plant": {f: _encode_array(getattr(self.plant, f)) for f in Plant.specs()},
                 "estimate": {p: np.asarray(getattr(self.plant, p)).tolist() for p in self.params},
                 "std": {p: np.asarray(v).tolist() for p, v in self.std.items()},
                 "residual_rms_m": self.residual_rms.tolist(),
@@ -102,8 +134,10 @@ class Identification:
                 "autocorrelation_time": self.autocorrelation_time}
 
     def plant_toml(self) -> str:
-        """The fitted plant as a study fragment (a ``[plant]`` table with every field)."""
-        lines = ["# identified by fsmc identify; one standard deviation in the comments", "[plant]"]
+        """The fitted plant as a study fragment (a ``[plant]`` table with every field; per-axis
+        fields as arrays of n values)."""
+        lines = [f"# identified by fsmc identify ({self.n} axes); one standard deviation in the "
+                 "comments", "[plant]"]
         for f, sp in Plant.specs().items():
             v = np.asarray(getattr(self.plant, f), dtype=float)
             val = repr(float(v)) if v.ndim == 0 else "[" + ", ".join(repr(float(x)) for x in v) + "]"
@@ -118,8 +152,6 @@ def load_identification(path) -> Identification:
     """Read a report written by ``fsmc identify`` (``identify.json``)."""
     from pathlib import Path
 
-    from fsmc.tuning.result import _decode
-
     path = Path(path)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
@@ -128,7 +160,12 @@ def load_identification(path) -> Identification:
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise ValueError(f"{path}: not an identification report (format {FORMAT!r})")
     try:
-        plant = Plant(**{f: jnp.asarray(_decode(data["plant"][f], f)) for f in Plant.specs()})
+        plant = Plant(**{f: jnp.asarray(_decode_array(data["plant"][f], f"plant.{f}"))
+                         for f in Plant.specs()})
+        n = check_plant(plant)
+        for p, v in data["std"].items():
+            if np.shape(v) != (n,):
+                raise ValueError(f"std.{p} has shape {np.shape(v)}, the plant has n = {n} axes")
         return Identification(
             plant=plant, params=tuple(data["params"]),
             std={p: np.asarray(v, float) for p, v in data["std"].items()},
@@ -149,7 +186,7 @@ def _pack(plant0: Plant, params):
     base = {p: jnp.asarray(getattr(plant0, p)) for p in params}
     scale = {p: jnp.maximum(jnp.abs(base[p]), 1.0) for p in params}
 
-    def to_plant(theta):  # theta (P, 3)
+    def to_plant(theta):  # theta (P, n)
         fields = {}
         for i, p in enumerate(params):
             fields[p] = base[p] + scale[p] * theta[i] if p in LINEAR else base[p] * jnp.exp(theta[i])
@@ -159,7 +196,7 @@ def _pack(plant0: Plant, params):
 
 
 def _autocorrelation_time(r: np.ndarray, max_lag: int = 200) -> float:
-    """Integrated autocorrelation time of residuals (N, 3), averaged over legs (>= 1)."""
+    """Integrated autocorrelation time of residuals (N, n), averaged over axes (>= 1)."""
     taus = []
     for x in np.asarray(r).reshape(r.shape[0], -1).T:
         x = x - x.mean()
@@ -186,29 +223,23 @@ def _segments(n: int, length: int) -> np.ndarray:
     return starts if len(starts) else np.array([0])
 
 
-def _open_loop_model(plant0, params, dt, n_sub, force, f_dis, length):
-    """Residual function of (theta (P, 3), states (M, 2, 3)) for segments of ``length``."""
+def _open_loop_model(plant0, params, dt, n_sub):
+    """The model of one segment, ``(theta (P, n), state (2, n), F (L, n), f_dis (L, n)) ->
+    q (L, n)``: the axis strategy's own sample (`AXIS.integrate`), every axis at once (the
+    rigid axis's kernels are elementwise, so the (n,) parameter arrays act per axis)."""
     to_plant = _pack(plant0, params)
     h = dt / n_sub
 
     def segment(theta, state, F, fd):
         pl = to_plant(theta)
+        p = axesmod.axis_params(AXIS, {k: getattr(pl, k) for k in (*AXIS.params, "v_s")})
 
         def step(carry, inp):
-            q, qd = carry
             f, d = inp
-            legs = []
-            for i in range(3):
-                def accel(x, v, i=i):
-                    fr = plantmod.friction(pl.viscous[i], pl.coulomb[i], pl.v_s, v)
-                    return plantmod.acceleration(pl.mass[i], fr, f[i], pl.gravity_load[i] + d[i])
-                legs.append(plantmod.rk4(q[i], qd[i], accel, h, n_sub))
-            q_new = jnp.stack([leg[0] for leg in legs])
-            qd_new = jnp.stack([leg[1] for leg in legs])
-            return (q_new, qd_new), q
+            return AXIS.integrate(p, carry, f, d, None, h, n_sub), AXIS.output(carry)[0]
 
-        _, qs = jax.lax.scan(step, (state[0], state[1]), (F, fd))
-        return qs  # (length, 3): the position at each sample of the segment
+        _, qs = jax.lax.scan(step, AXIS.init(state[0], state[1]), (F, fd))
+        return qs  # (length, n): the position at each sample of the segment
 
     return segment
 
@@ -223,12 +254,24 @@ def _initial_states(q_meas, starts, length, dt) -> np.ndarray:
         t = np.arange(len(seg)) * dt
         A = np.stack([np.ones_like(t), t], 1)
         coef, *_ = np.linalg.lstsq(A, seg, rcond=None)
-        out.append(coef)  # (2, 3): position, velocity
+        out.append(coef)  # (2, n): position, velocity
     return np.asarray(out)
 
 
-def _lm(residual_and_jac, x0, n_plant, *, iterations, tol, progress, label):
-    """Levenberg-Marquardt on a residual vector; returns (x, history, converged, J, r)."""
+MAX_STEP = 0.5  # most a plant parameter may move in one iteration (log ratio, or scaled offset)
+
+
+def _lm(residual_and_jac, x0, n_plant, *, iterations, tol, progress, label,
+        max_step: float = MAX_STEP):
+    """Levenberg-Marquardt on a residual vector; returns (x, history, converged, J, r).
+
+    A trust region on the plant parameters (the first ``n_plant`` entries): a step that moves
+    one of them by more than ``max_step`` is shortened along itself to that length (on the
+    shipped record it changes the path, not the minimum). Without it a weakly determined
+    field can be thrown far in its log by the first step: on a six-axis record with Coulomb
+    and viscous friction nearly collinear (velocities near ``v_s``) the first step moved one
+    log(viscous) by 12 and a later one left it at ~0, where its Jacobian column vanishes and
+    it never comes back. ``max_step=inf`` gives the plain Levenberg-Marquardt step."""
     from tqdm.auto import tqdm
 
     x, lam = np.asarray(x0, float), 1e-3
@@ -247,6 +290,9 @@ def _lm(residual_and_jac, x0, n_plant, *, iterations, tol, progress, label):
             except np.linalg.LinAlgError:
                 lam *= 10.0
                 continue
+            big = float(np.max(np.abs(step[:n_plant]))) if n_plant else 0.0
+            if big > max_step:  # outside the trust region: shorten the step along itself
+                step = step * (max_step / big)
             r_new, J_new = residual_and_jac(x + step)
             cost_new = float(r_new @ r_new)
             if np.isfinite(cost_new) and cost_new <= cost:
@@ -270,16 +316,27 @@ def _lm(residual_and_jac, x0, n_plant, *, iterations, tol, progress, label):
     return x, np.asarray(history), converged, J, r
 
 
+def _signal(data: dict, name: str, N: int, n: int, columns: str) -> np.ndarray:
+    """``data[name]`` as an (N, n) float array, or a `ValueError` naming both shapes."""
+    a = np.asarray(data[name], float)
+    if a.shape != (N, n):
+        raise ValueError(f"data[{name!r}] has shape {a.shape}, but a record of {N} samples of a "
+                         f"plant with n = {n} axes needs ({N}, {n}) (columns {columns})")
+    return a
+
+
 def identify(plant0: Plant, data: dict, params: Sequence[str] = PARAMS, *,
              mode: str = "open_loop", gains: Gains | None = None,
              controller: Controller | None = None, holdout: float = 0.25,
              segment: float = 0.1, n_sub: int = 1, iterations: int = 30, tol: float = 1e-10,
              progress: bool = True) -> Identification:
-    """Fit ``params`` (per-leg fields of `PARAMS`) of ``plant0`` to a recorded run.
+    """Fit ``params`` (per-axis fields of `PARAMS`) of ``plant0`` (n axes) to a recorded run.
 
-    ``data``: a record (`fsmc.identification.records.read_record`): ``dt``, ``q_meas`` and, for the
-    open-loop replay, ``force`` (``f_dis`` if known); for the closed-loop replay, ``q_ref``
-    (``qd_ref``, ``qdd_ref`` optional) with the recorded ``gains`` and ``controller``.
+    ``data``: a record (`fsmc.identification.records.read_record`) of the same n axes:
+    ``dt``, ``q_meas`` (N, n) and, for the open-loop replay, ``force`` (``f_dis`` if known);
+    for the closed-loop replay, ``q_ref`` (``qd_ref``, ``qdd_ref`` optional) with the
+    recorded ``gains`` (n coordinates) and ``controller`` (its ``function_map`` the machine's
+    (n, n) map; the default `Controller()` carries the paper's eq. 26 and fits n = 3 only).
     ``holdout``: the fraction at the end kept for validation. ``segment`` [s]: length of the
     open-loop shooting segments. Returns an `Identification` (module docstring).
     """
@@ -292,54 +349,65 @@ def identify(plant0: Plant, data: dict, params: Sequence[str] = PARAMS, *,
         raise ValueError("data must be a record with dt and q_meas (fsmc.identification.records.read_record)")
     if not (isinstance(holdout, (int, float)) and 0.0 <= holdout < 0.9):
         raise ValueError(f"holdout must be in [0, 0.9), got {holdout!r}")
+    n_axes = check_plant(plant0)
     for p in params:
         v = np.asarray(getattr(plant0, p))
         if p not in LINEAR and np.any(v <= 0):
             raise ValueError(f"plant0.{p} = {v.tolist()} must be positive to be fitted "
                              "(log parameterisation); start from a rough positive guess")
-    dt, q_meas = float(data["dt"]), np.asarray(data["q_meas"], float)
+    dt = float(data["dt"])
+    q_meas = np.asarray(data["q_meas"], float)
+    if q_meas.ndim != 2:
+        raise ValueError(f"data['q_meas'] must have shape (N, n), one column per axis, got {q_meas.shape}")
     n = q_meas.shape[0]
+    q_meas = _signal(data, "q_meas", n, n_axes, f"q1..q{n_axes}")
     n_fit = int(round(n * (1.0 - holdout)))
     if n_fit < 10:
         raise ValueError(f"the record has {n} samples; {n_fit} to fit is too few")
-    theta0 = np.zeros((len(params), 3))
+    sig = {}
+    for name, col in (("force", "F"), ("f_dis", "f_dis"), ("q_ref", "q_ref"), ("qd_ref", "qd_ref"),
+                      ("qdd_ref", "qdd_ref")):
+        if name in data:
+            sig[name] = _signal(data, name, n, n_axes, f"{col}1..{col}{n_axes}")
+    theta0 = np.zeros((len(params), n_axes))
     if mode == "open_loop":
-        if "force" not in data:
-            raise ValueError("open-loop replay needs the recorded leg forces (columns F1..F3)")
-        run = _open_loop(plant0, params, dt, n_sub, data, q_meas, n_fit, segment, theta0,
+        if "force" not in sig:
+            raise ValueError(f"open-loop replay needs the recorded axis forces (columns F1..F{n_axes})")
+        run = _open_loop(plant0, params, dt, n_sub, sig, q_meas, n_fit, segment, theta0,
                          iterations, tol, progress)
     else:
-        if gains is None or controller is None or "q_ref" not in data:
-            raise ValueError("closed-loop replay needs the recorded references (q_ref1..3), "
+        if gains is None or controller is None or "q_ref" not in sig:
+            raise ValueError(f"closed-loop replay needs the recorded references (q_ref1..q_ref{n_axes}), "
                              "gains and controller")
-        run = _closed_loop(plant0, params, dt, n_sub, data, q_meas, n_fit, gains, controller,
+        run = _closed_loop(plant0, params, dt, n_sub, sig, q_meas, n_fit, gains, controller,
                            theta0, iterations, tol, progress)
     theta, hist, converged, J, r, r_val, simulated = run
+    P = len(params)
     to_plant = _pack(plant0, params)
-    plant = jax.tree_util.tree_map(np.asarray, to_plant(jnp.asarray(theta[: len(params) * 3]
-                                                                     .reshape(len(params), 3))))
+    plant = jax.tree_util.tree_map(np.asarray, to_plant(jnp.asarray(theta[: P * n_axes]
+                                                                     .reshape(P, n_axes))))
     # covariance of all parameters, then the plant block (segment states marginalised)
     m = len(r)
     n_par = J.shape[1]
-    tau = _autocorrelation_time(r.reshape(-1, 3))
+    tau = _autocorrelation_time(r.reshape(-1, n_axes))
     # sandwich (heteroscedasticity-robust) covariance: quantisation error is not uniform in
-    # time (near velocity reversals a leg dwells on one quantum), so weight each sample by its
+    # time (near velocity reversals an axis dwells on one quantum), so weight each sample by its
     # own squared residual instead of the mean variance
     bread = np.linalg.pinv(J.T @ J)
     meat = (J * (r * r)[:, None]).T @ J
     cov = bread @ meat @ bread * tau * m / max(m - n_par, 1)
-    k = len(params) * 3
-    sd_theta = np.sqrt(np.maximum(np.diag(cov)[:k], 0.0)).reshape(len(params), 3)
+    k = P * n_axes
+    sd_theta = np.sqrt(np.maximum(np.diag(cov)[:k], 0.0)).reshape(P, n_axes)
     cov_theta = cov[:k, :k]
     std = {}
     for i, p in enumerate(params):
         v = np.asarray(getattr(plant, p))
         base = np.asarray(getattr(plant0, p))
         std[p] = sd_theta[i] * (np.maximum(np.abs(base), 1.0) if p in LINEAR else v)
-    rr = r.reshape(-1, 3)
+    rr = r.reshape(-1, n_axes)
     res_rms = np.sqrt(np.mean(rr**2, axis=0))
-    val_rms = (np.sqrt(np.mean(r_val.reshape(-1, 3) ** 2, axis=0)) if r_val is not None and r_val.size
-               else np.full(3, np.nan))
+    val_rms = (np.sqrt(np.mean(r_val.reshape(-1, n_axes) ** 2, axis=0))
+               if r_val is not None and r_val.size else np.full(n_axes, np.nan))
     return Identification(plant=plant, params=params, std=std, residual_rms=res_rms,
                           validation_rms=val_rms, mode=mode, iterations=len(hist) - 1,
                           converged=converged, history=hist, samples=(n_fit, n - n_fit),
@@ -349,11 +417,12 @@ def identify(plant0: Plant, data: dict, params: Sequence[str] = PARAMS, *,
 
 def _open_loop(plant0, params, dt, n_sub, data, q_meas, n_fit, segment, theta0, iterations,
                tol, progress):
-    force = np.asarray(data["force"], float)
-    f_dis = np.asarray(data.get("f_dis", np.zeros_like(force)), float)
+    force = data["force"]
+    f_dis = data.get("f_dis", np.zeros_like(force))
     length = max(10, int(round(segment / dt)))
-    model = _open_loop_model(plant0, params, dt, n_sub, force, f_dis, length)
-    P = len(params)
+    model = _open_loop_model(plant0, params, dt, n_sub)
+    P, n_axes = theta0.shape
+    S = 2 * n_axes  # each segment's start state: position and velocity of every axis
 
     def batches(lo, hi):
         starts = _segments(hi - lo, length) + lo
@@ -367,21 +436,17 @@ def _open_loop(plant0, params, dt, n_sub, data, q_meas, n_fit, segment, theta0, 
 
     def place(lo, hi, r):
         _, idx, valid = batches(lo, hi)
-        rows = r.reshape(idx.shape + (3,))
+        rows = r.reshape(idx.shape + (n_axes,))
         simulated[idx[valid]] = rows[valid] + q_meas[idx[valid]]
 
-    def make(lo, hi, fit_plant: bool):
+    def make(lo, hi):
         starts, idx, valid = batches(lo, hi)
         F, fd, qm = (jnp.asarray(a[idx]) for a in (force, f_dis, q_meas))
         w = jnp.asarray(valid, float)[..., None]
 
-        def res(theta, states):
-            sims = jax.vmap(lambda s, f, d: model(theta, s * scale, f, d))(states, F, fd)
-            return ((sims - qm) * w).reshape(-1)
-
         @jax.jit
         def res_jac(theta, states):
-            # per segment: d r_m / d (theta, state_m), forward mode (P*3 + 6 tangents)
+            # per segment: d r_m / d (theta, state_m), forward mode (P*n + 2n tangents)
             def one(s, f, d, q, ww):
                 fn = lambda th, st: ((model(th, st * scale, f, d) - q) * ww).reshape(-1)
                 r = fn(theta, s)
@@ -390,7 +455,7 @@ def _open_loop(plant0, params, dt, n_sub, data, q_meas, n_fit, segment, theta0, 
             return jax.vmap(one)(states, F, fd, qm, w)
 
         states0 = _initial_states(q_meas, starts, length, dt) / scale
-        return starts, res, res_jac, states0
+        return starts, res_jac, states0
 
     def assemble(res_jac, theta, states, fit_plant):
         r, jt, js = (np.asarray(a) for a in res_jac(jnp.asarray(theta), jnp.asarray(states)))
@@ -398,31 +463,32 @@ def _open_loop(plant0, params, dt, n_sub, data, q_meas, n_fit, segment, theta0, 
         blocks = []
         if fit_plant:
             blocks.append(jt.reshape(M * L, -1))
-        bd = np.zeros((M * L, M * 6))
+        bd = np.zeros((M * L, M * S))
         for mi in range(M):
-            bd[mi * L:(mi + 1) * L, mi * 6:(mi + 1) * 6] = js[mi]
+            bd[mi * L:(mi + 1) * L, mi * S:(mi + 1) * S] = js[mi]
         blocks.append(bd)
         return r.reshape(-1), np.concatenate(blocks, axis=1)
 
-    starts, _, res_jac, states0 = make(0, n_fit, True)
+    starts, res_jac, states0 = make(0, n_fit)
     M = len(starts)
+    k = P * n_axes
     x0 = np.concatenate([theta0.reshape(-1), states0.reshape(-1)])
 
     def rj(x):
-        th, st = x[: P * 3].reshape(P, 3), x[P * 3:].reshape(M, 2, 3)
+        th, st = x[:k].reshape(P, n_axes), x[k:].reshape(M, 2, n_axes)
         return assemble(res_jac, th, st, True)
 
-    x, hist, conv, J, r = _lm(rj, x0, P * 3, iterations=iterations, tol=tol, progress=progress,
+    x, hist, conv, J, r = _lm(rj, x0, k, iterations=iterations, tol=tol, progress=progress,
                               label="identify (open loop)")
-    theta = x[: P * 3].reshape(P, 3)
+    theta = x[:k].reshape(P, n_axes)
     place(0, n_fit, r)
     r_val = None
     if n_fit < q_meas.shape[0] - length // 2:  # validation: fit only the segments' states
-        _, _, res_jac_v, sv0 = make(n_fit, q_meas.shape[0], False)
+        _, res_jac_v, sv0 = make(n_fit, q_meas.shape[0])
         Mv = sv0.shape[0]
 
         def rj_v(s):
-            return assemble(res_jac_v, theta, s.reshape(Mv, 2, 3), False)
+            return assemble(res_jac_v, theta, s.reshape(Mv, 2, n_axes), False)
 
         sv, _, _, _, r_val = _lm(rj_v, sv0.reshape(-1), 0, iterations=10, tol=tol,
                                  progress=False, label="validate")
@@ -433,19 +499,23 @@ def _open_loop(plant0, params, dt, n_sub, data, q_meas, n_fit, segment, theta0, 
 def _closed_loop(plant0, params, dt, n_sub, data, q_meas, n_fit, gains, controller, theta0,
                  iterations, tol, progress):
     from fsmc.rollout.simulation import run_trajectory
+    from fsmc.rollout.validate import check_inputs
 
-    q_ref = np.asarray(data["q_ref"], float)
+    q_ref = data["q_ref"]
     if "qd_ref" in data and "qdd_ref" in data:
         from fsmc.model.references import Reference
 
-        ref = Reference(q_ref, np.asarray(data["qd_ref"]), np.asarray(data["qdd_ref"]))
+        ref = Reference(q_ref, data["qd_ref"], data["qdd_ref"])
     else:
         ref = q_ref
-    f_dis = np.asarray(data.get("f_dis", np.zeros_like(q_ref)), float)
+    f_dis = data.get("f_dis", np.zeros_like(q_ref))
     sc = Scenario.from_reference(ref, dt, f_dis=f_dis, n_sub=n_sub, q0=q_meas[0])
     to_plant = _pack(plant0, params)
     key = jax.random.key(0)
-    P = len(params)
+    P, n_axes = theta0.shape
+    # the simulator's own checks before anything compiles: gains of n coordinates, and the
+    # controller's function map must act on n axes (the default, eq. 26, only on three)
+    check_inputs(plant0, gains, sc, controller, None, key)
     qm = jnp.asarray(q_meas)
 
     def sim(theta):
@@ -458,12 +528,12 @@ def _closed_loop(plant0, params, dt, n_sub, data, q_meas, n_fit, gains, controll
         return r, jax.jacfwd(sim)(theta)
 
     def rj_part(x, lo, hi):
-        r, j = (np.asarray(a) for a in res_jac(jnp.asarray(x.reshape(P, 3))))
-        return r[lo:hi].reshape(-1), j[lo:hi].reshape((hi - lo) * 3, -1)
+        r, j = (np.asarray(a) for a in res_jac(jnp.asarray(x.reshape(P, n_axes))))
+        return r[lo:hi].reshape(-1), j[lo:hi].reshape((hi - lo) * n_axes, -1)
 
-    x, hist, conv, J, r = _lm(lambda x: rj_part(x, 0, n_fit), theta0.reshape(-1), P * 3,
+    x, hist, conv, J, r = _lm(lambda x: rj_part(x, 0, n_fit), theta0.reshape(-1), P * n_axes,
                               iterations=iterations, tol=tol, progress=progress,
                               label="identify (closed loop)")
     r_val = rj_part(x, n_fit, q_meas.shape[0])[0] if n_fit < q_meas.shape[0] else None
-    simulated = np.asarray(sim(jnp.asarray(x.reshape(P, 3)))) + q_meas
+    simulated = np.asarray(sim(jnp.asarray(x.reshape(P, n_axes)))) + q_meas
     return x, hist, conv, J, r, r_val, simulated

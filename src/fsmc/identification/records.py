@@ -1,22 +1,25 @@
 """Recorded signals: CSV and NPZ files with named columns, read and checked.
 
-A record holds samples at a constant sample time. Columns (units in brackets):
+A record of a machine with n axes (n >= 1) holds samples at a constant sample time.
+Columns (units in brackets):
 
     t                       s, sample times (optional; if given, equally spaced)
-    q1, q2, q3              m, measured leg positions          (or NPZ array q_meas (N, 3))
-    F1, F2, F3              N, applied leg forces              (or force (N, 3))
-    q_ref1 .. q_ref3        m, leg position references         (or q_ref (N, 3))
-    qd_ref1 .. qd_ref3      m/s                                 (or qd_ref (N, 3))
-    qdd_ref1 .. qdd_ref3    m/s^2                               (or qdd_ref (N, 3))
-    f_dis1 .. f_dis3        N, known disturbance per leg        (or f_dis (N, 3))
+    q1 .. qn                m, measured axis positions         (or NPZ array q_meas (N, n))
+    F1 .. Fn                N, applied axis forces             (or force (N, n))
+    q_ref1 .. q_refn        m, axis position references        (or q_ref (N, n))
+    qd_ref1 .. qd_refn      m/s                                 (or qd_ref (N, n))
+    qdd_ref1 .. qdd_refn    m/s^2                               (or qdd_ref (N, n))
+    f_dis1 .. f_disn        N, known disturbance per axis       (or f_dis (N, n))
 
-Per-leg columns come as three numbered columns (CSV or NPZ) or one (N, 3) NPZ array; a CSV
-file has one header row of names, then numbers (comma separated; lines starting with ``#``
-are comments). Every error names the file, the column and, for a bad number, the row.
+Per-axis signals come as n numbered columns ``1..n`` (CSV or NPZ) or one (N, n) NPZ array;
+n is read from the columns present, and every signal of a record must have the same n (the
+paper's machine: n = 3, ``q1, q2, q3``). A CSV file has one header row of names, then
+numbers (comma separated; lines starting with ``#`` are comments). Every error names the
+file, the column and, for a bad number, the row.
 
 Example:
     >>> rec = fsmc.identification.records.read_record("run.csv")
-    >>> rec["q_meas"].shape, rec["dt"]
+    >>> rec["q_meas"].shape, rec["axes"], rec["dt"]      # (N, n), n, s
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 import zipfile
 from pathlib import Path
 
@@ -78,9 +82,23 @@ def _finite(path, name, x, col=None) -> np.ndarray:
     return x
 
 
+def _numbered(cols, prefix: str) -> dict[int, str]:
+    """The columns ``prefix1, prefix2, ...`` present: index -> column name (canonical
+    numbers from 1 only: ``q0`` or ``q01`` is not one of them)."""
+    pat = re.compile(re.escape(prefix) + r"([1-9][0-9]*)")
+    out = {}
+    for c in cols:
+        m = pat.fullmatch(c)
+        if m:
+            out[int(m.group(1))] = c
+    return out
+
+
 def read_record(path, *, dt: float | None = None) -> dict:
-    """The signals of a recorded run: ``{"dt", "n", name: (N, 3) array for each signal
-    present}``. ``dt`` [s] is taken from the ``t`` column, or must be given without one."""
+    """The signals of a recorded run of a machine with n axes: ``{"dt", "n", "axes", name:
+    (N, n) array for each signal present}``, with ``"n"`` the number of samples N and
+    ``"axes"`` the number of axes n (read from the columns; every signal must agree).
+    ``dt`` [s] is taken from the ``t`` column, or must be given without one."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"record {str(path)!r} does not exist or is not a file")
@@ -98,22 +116,31 @@ def read_record(path, *, dt: float | None = None) -> dict:
         raise ValueError(f"record {path}: unknown format {path.suffix!r}; use .csv or .npz")
     out: dict = {}
     used = set()
+    groups: dict[str, int] = {}  # how each signal was given -> its number of axes
     for name, (prefix, _unit) in SIGNALS.items():
-        numbered = [f"{prefix}{i}" for i in (1, 2, 3)]
-        have = [c for c in numbered if c in cols]
+        have = _numbered(cols, prefix)
         if name in cols:
             a = _finite(path, name, np.asarray(cols[name]))
-            if a.ndim != 2 or a.shape[1] != 3:
-                raise ValueError(f"{path}: array {name!r} must have shape (N, 3), got {a.shape}")
+            if a.ndim != 2 or a.shape[1] < 1:
+                raise ValueError(f"{path}: array {name!r} must have shape (N, n), one column per "
+                                 f"axis, got {a.shape}")
             out[name] = a
             used.add(name)
+            groups[name] = a.shape[1]
         elif have:
-            if len(have) != 3:
-                missing = sorted(set(numbered) - set(have))
-                raise ValueError(f"{path}: column {missing[0]!r} is missing ({', '.join(numbered)} "
-                                 "go together)")
+            k = max(have)
+            if len(have) != k:  # a gap: name the first missing column (within len(have) + 1)
+                gap = next(i for i in range(1, k + 1) if i not in have)
+                raise ValueError(f"{path}: column {prefix + str(gap)!r} is missing "
+                                 f"({prefix}1..{prefix}{k} go together)")
+            numbered = [have[i] for i in range(1, k + 1)]
             out[name] = np.stack([_finite(path, c, np.asarray(cols[c]).reshape(-1)) for c in numbered], 1)
             used.update(numbered)
+            groups[f"{prefix}1..{prefix}{k}" if k > 1 else f"{prefix}1"] = k
+    if len(set(groups.values())) > 1:
+        listed = ", ".join(f"{g} ({k})" for g, k in groups.items())
+        raise ValueError(f"{path}: the signals have different numbers of axes: {listed}; every "
+                         "signal needs one column per axis")
     n = {name: a.shape[0] for name, a in out.items()}
     if "t" in cols:
         t = _finite(path, "t", np.asarray(cols["t"]).reshape(-1))
@@ -121,13 +148,13 @@ def read_record(path, *, dt: float | None = None) -> dict:
         used.add("t")
     if not out:
         raise ValueError(f"{path}: no known signal; columns are {sorted(cols)}, expected some of "
-                         f"{', '.join(p + '1..3' for p, _ in SIGNALS.values())}")
+                         f"{', '.join(p + '1..' + p + 'n' for p, _ in SIGNALS.values())}")
     if len(set(n.values())) > 1:
         raise ValueError(f"{path}: columns have different lengths {n}")
     unknown = sorted(set(cols) - used)
     if unknown:
         raise ValueError(f"{path}: unknown column {unknown[0]!r}; known: t, "
-                         + ", ".join(f"{p}1..{p}3 or {k}" for k, (p, _) in SIGNALS.items()))
+                         + ", ".join(f"{p}1..{p}n or {k}" for k, (p, _) in SIGNALS.items()))
     count = next(iter(n.values()))
     if count < 3:
         raise ValueError(f"{path}: {count} rows; a record needs at least 3 samples")
@@ -146,15 +173,15 @@ def read_record(path, *, dt: float | None = None) -> dict:
         dt = step
     if dt is None:
         raise ValueError(f"{path}: no column 't'; give the sample time dt")
-    out["dt"], out["n"] = float(dt), int(count)
+    out["dt"], out["n"], out["axes"] = float(dt), int(count), int(next(iter(groups.values())))
     return out
 
 
 def write_record(path, signals: dict, dt: float, *, fmt: str | None = None,
                  digits: int = 17) -> Path:
-    """Write ``signals`` (name -> (N, 3) arrays, names of `SIGNALS`) with a ``t`` column as
-    CSV or NPZ (by suffix); returns the path. For files inside a run's output folder use
-    `fsmc._files.OutputDir` instead, which writes atomically."""
+    """Write ``signals`` (name -> (N, n) arrays, names of `SIGNALS`, one n for all) with a
+    ``t`` column as CSV or NPZ (by suffix); returns the path. For files inside a run's output
+    folder use `fsmc._files.OutputDir` instead, which writes atomically."""
     path = Path(path)
     data = record_bytes(signals, dt, fmt or path.suffix.lower().lstrip("."), digits=digits)
     path.write_bytes(data)
@@ -162,21 +189,35 @@ def write_record(path, signals: dict, dt: float, *, fmt: str | None = None,
 
 
 def record_bytes(signals: dict, dt: float, fmt: str, *, digits: int = 17) -> bytes:
-    """The bytes of a record file (CSV numbers with ``digits`` significant digits)."""
-    n = {k: np.asarray(v).shape[0] for k, v in signals.items()}
+    """The bytes of a record file (CSV numbers with ``digits`` significant digits) of
+    ``signals``: name -> (N, n) arrays, one N and one n for all."""
+    unknown = sorted(set(signals) - set(SIGNALS))
+    if unknown:
+        raise ValueError(f"unknown signal {unknown[0]!r}; signals are {', '.join(SIGNALS)}")
+    if not signals:
+        raise ValueError("no signal to write")
+    arrays = {k: np.asarray(v, float) for k, v in signals.items()}
+    for k, a in arrays.items():
+        if a.ndim != 2 or a.shape[1] < 1:
+            raise ValueError(f"signal {k!r} must have shape (N, n), one column per axis, got {a.shape}")
+    n = {k: a.shape[0] for k, a in arrays.items()}
     if len(set(n.values())) != 1:
         raise ValueError(f"signals have different lengths {n}")
+    axes = {k: a.shape[1] for k, a in arrays.items()}
+    if len(set(axes.values())) != 1:
+        raise ValueError(f"signals have different numbers of axes {axes}")
     count = next(iter(n.values()))
     t = np.arange(count) * float(dt)
     if fmt == "npz":
         buf = io.BytesIO()
-        np.savez(buf, t=t, **{k: np.asarray(v, float) for k, v in signals.items()})
+        np.savez(buf, t=t, **arrays)
         return buf.getvalue()
     if fmt not in ("csv", "txt"):
         raise ValueError(f"unknown record format {fmt!r}; use csv or npz")
-    names = ["t"] + [f"{SIGNALS[k][0]}{i}" for k in signals for i in (1, 2, 3)]
-    cols = [t] + [np.asarray(v, float)[:, i] for v in signals.values() for i in range(3)]
-    units = ", ".join(f"{SIGNALS[k][0]}1..3 [{SIGNALS[k][1]}]" for k in signals)
+    names = ["t"] + [f"{SIGNALS[k][0]}{i + 1}" for k, a in arrays.items() for i in range(a.shape[1])]
+    cols = [t] + [a[:, i] for a in arrays.values() for i in range(a.shape[1])]
+    k = next(iter(axes.values()))
+    units = ", ".join(f"{SIGNALS[s][0]}1..{k} [{SIGNALS[s][1]}]" for s in arrays)
     lines = [f"# t [s], {units}", ",".join(names)]
     fmt_num = (lambda x: repr(float(x))) if digits >= 17 else (lambda x: f"{float(x):.{digits}g}")
     lines += [",".join(fmt_num(c[r]) for c in cols) for r in range(count)]
