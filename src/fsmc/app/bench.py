@@ -47,6 +47,7 @@ FULL = dict(
     memory_batch=256, memory_horizons=(1.0, 3.0, 10.0), rss=True,
     batch_sizes=(16, 64, 256, 1024, 4096), batch_steps=2000, batch_numpy_steps=100,
     workers=True,  # fresh processes: one core, two host devices, peak RSS
+    axes_batch=1024, axes_steps=2000,
 )
 QUICK = dict(
     forward_batch=512, forward_steps=1000, numpy_steps=50, repeats=1,
@@ -54,6 +55,7 @@ QUICK = dict(
     grad_batch=16, grad_steps=1000,
     memory_batch=16, memory_horizons=(0.05, 0.1, 0.2), rss=True,
     batch_sizes=(16, 64, 256), batch_steps=300, batch_numpy_steps=30, workers=True,
+    axes_batch=64, axes_steps=300,
 )
 
 
@@ -351,6 +353,9 @@ def run_benchmarks(sizes: dict = FULL, out: str | None = None) -> dict:
                                     sizes["rss"] and workers)
     result["batch_sizes"] = bench_batch_sizes(sizes["batch_sizes"], sizes["batch_steps"],
                                               sizes["batch_numpy_steps"])
+    from fsmc.app.bench_axes import bench_axes
+
+    result["axes"] = bench_axes(sizes["axes_batch"], sizes["axes_steps"], sizes["repeats"])
     result["wall_seconds"] = time.perf_counter() - t0
     if out is not None:
         os.makedirs(out, exist_ok=True)
@@ -406,6 +411,10 @@ def format_table(r: dict) -> str:
         rs = m["rss_reverse"]
         lines.append(row(f"memory: whole-process peak RSS, reverse, {rs['batch']} x {rs['steps']}",
                          f"{rs['peak_rss_mb']:.0f} MiB"))
+    if "axes" in r:
+        from fsmc.app.bench_axes import format_rows
+
+        lines += format_rows(r["axes"], row, _si)
     lines += ["", "throughput vs batch size [config-steps/s]:  B   fsmc.sweep   NumPy"]
     for b in r["batch_sizes"]["rows"]:
         lines.append(f"{'':43s}{b['batch']:5d}   {_si(b['jax_config_steps_per_s']):10s} "
