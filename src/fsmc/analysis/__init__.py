@@ -3,10 +3,12 @@
 - `linearize`: the exact discrete-time linearisation of the simulator's own step
   (`fsmc.rollout.step.Loop.step`, by `jax.jacfwd`) about an operating point, as a
   `LinearModel` (A, B, C, D, dt and named inputs/outputs; ``.to_control()`` exports it to
-  python-control);
+  python-control), for a machine of any n axes (n from the plant; coordinate and axis
+  names from `coordinate_names` and `axis_names`, or given);
 - on a model (`fsmc.analysis.frequency`): `poles`, `frequency_response`, `transfer`,
-  `reference_response`, the per-coordinate `sensitivity`, `complementary_sensitivity`,
-  `loop_gain`, `disturbance_to_error`, `noise_to_force`, `estimate_response`, and
+  `reference_response`, `response_at` (one frequency, from the matrices), the
+  per-coordinate (per-axis) `sensitivity`, `complementary_sensitivity`, `loop_gain`,
+  `disturbance_to_error`, `noise_to_force`, `estimate_response` ((..., n_f, n) arrays), and
   `loop_report` (gain and phase margins, peak sensitivity, bandwidth), `white_noise_rms`;
 - criteria of a gain set for tuning (`fsmc.analysis.criteria`): `peak_sensitivity`,
   `gain_margin`, `phase_margin`, `bandwidth`, `max_pole_real`, each
@@ -33,13 +35,17 @@ from fsmc.analysis.criteria import (
 from fsmc.analysis.frequency import (
     Poles, complementary_sensitivity, disturbance_to_error, estimate_response, frequency_grid,
     frequency_response, gain_db, loop_gain, noise_to_force, phase_deg, poles,
-    reference_response, sensitivity, spectral_abscissa, transfer, white_noise_rms,
+    reference_response, response_at, sensitivity, spectral_abscissa, transfer, white_noise_rms,
 )
 from fsmc.analysis.margins import LoopReport, Margins, loop_report, margins, siso_margins, siso_report
-from fsmc.analysis.linear import LinearModel, OperatingPoint, coordinate_names, linearize
+from fsmc.analysis.linear import (
+    LinearModel, OperatingPoint, axis_labels, axis_names, coordinate_names, io_names,
+    is_paper_map, linearize,
+)
 
 __all__ = [
-    "LinearModel", "OperatingPoint", "linearize", "coordinate_names",
+    "LinearModel", "OperatingPoint", "linearize", "coordinate_names", "axis_names",
+    "axis_labels", "io_names", "is_paper_map", "response_at",
     "LoopReport", "Margins", "Poles", "complementary_sensitivity", "disturbance_to_error",
     "estimate_response", "frequency_grid", "frequency_response", "gain_db", "loop_gain",
     "loop_report", "margins", "noise_to_force", "phase_deg", "poles", "reference_response",

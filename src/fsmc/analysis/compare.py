@@ -3,16 +3,23 @@
 
 - `configurations`: the estimators x DOB discretisations, as labelled `Controller`s;
 - `exact_model`: the plant with the controller's own model (the setting of eq. 7);
-- `eq7_sampled_poles`: closed form of the no-estimator loop's poles under sampling;
+- `eq7_sampled_poles`, `eq7_poles`, `eq7_sampled_model`: closed forms of the no-estimator
+  loop under sampling, per coordinate (its poles, and its discrete transfers from ``d_phi[c]``
+  to ``error[c]`` and ``u[c]`` for any n);
 - `summarise` / `analyse`: one linearised loop as a JSON-ready record (poles, delays,
   margins, Ms, bandwidth); `pole_table_markdown`: the poles of several as a table;
 - `quantisation_force_rms`: the leg force that a quantised sensor causes, predicted from
   the linear model with quantisation as white noise;
+- `placements`, `rejection_table`: the two DOB placements with unequal bandwidths.
+
+Everything works for a machine of any n axes (n from the plant; the coordinate and axis
+names from the models).
 - `jsonable`: numbers and arrays as JSON values (non-finite as ``None``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterable, Mapping
 
@@ -21,10 +28,13 @@ import numpy as np
 
 from fsmc.analysis.frequency import frequency_response, poles, white_noise_rms
 from fsmc.analysis.margins import loop_report
-from fsmc.analysis.linear import LinearModel, linearize
+from fsmc.analysis.linear import (
+    LinearModel, axis_labels, axis_names, coordinate_names, linearize,
+)
 from fsmc.model.controller import Controller
 from fsmc.model.estimators import ESTIMATORS as _STRATEGIES
 from fsmc.model.plant import Plant
+from fsmc.rollout import metrics
 
 ESTIMATORS = ("previous", "dob_function", "dob_robot", "none")
 FORMS = ("sampled", "exact")
@@ -59,19 +69,79 @@ def exact_model(plant: Plant) -> Plant:
                          quantum=0.0, pos_noise=0.0)
 
 
+def eq7_sampled_matrices(C, Q, D, dt) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The closed form of one coordinate of the loop without estimator (exact model, ideal
+    sensor, linear reaching, zero reference), sampled with a zero-order hold: ``(A, B, Cy,
+    Dy)`` of ``x_(k+1) = A x_k + B d_k``, ``y_k = Cy x_k + Dy d_k`` with the state ``x = (e,
+    v)`` (the coordinate's error and its rate), the input ``d = d_phi[c]`` [m/s^2] (held
+    over the sample, opposing the motion) and the outputs ``y = (error[c], u[c])``.
+
+    The virtual plant ``phidd = u - d`` over one sample: ``e+ = e + dt v + dt^2/2 (u - d)``,
+    ``v+ = v + dt (u - d)``, with the control ``u = -(D C/Q) e - (C/Q + D) v`` (eqs. 3, 6, 7),
+    computed from the state at the start of the sample.
+    """
+    C, Q, D, dt = (float(x) for x in (C, Q, D, dt))
+    lam, k = C / Q + D, D * C / Q
+    A = np.array([[1.0 - 0.5 * dt * dt * k, dt - 0.5 * dt * dt * lam],
+                  [-dt * k, 1.0 - dt * lam]])
+    B = np.array([[-0.5 * dt * dt], [-dt]])
+    Cy = np.array([[1.0, 0.0], [-k, -lam]])
+    return A, B, Cy, np.zeros((2, 1))
+
+
 def eq7_sampled_poles(C, Q, D, dt) -> np.ndarray:
     """Continuous-equivalent poles [1/s] (2,) of one coordinate of the loop without estimator,
-    exact model, ideal sensor, linear reaching, sampled with a zero-order hold (closed form).
+    exact model, ideal sensor, linear reaching, sampled with a zero-order hold (closed form,
+    the eigenvalues of `eq7_sampled_matrices`).
 
     The virtual plant ``phidd = u`` over one sample: ``e+ = e + dt v + dt^2/2 u``,
     ``v+ = v + dt u``, with ``u = -(D C/Q) e - (C/Q + D) v`` (eqs. 3, 6, 7). In continuous
     time the poles are ``-D`` and ``-C/Q``; sampling moves them by O(D dt).
     """
-    lam, k = C / Q + D, D * C / Q
-    M = np.array([[1.0 - 0.5 * dt * dt * k, dt - 0.5 * dt * dt * lam],
-                  [-dt * k, 1.0 - dt * lam]])
-    z = np.linalg.eigvals(M).astype(complex)
-    return np.sort_complex(np.log(z) / dt)
+    z = np.linalg.eigvals(eq7_sampled_matrices(C, Q, D, dt)[0]).astype(complex)
+    return np.sort_complex(np.log(z) / float(dt))
+
+
+def _per_coordinate(gains) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    C, Q, D = (np.atleast_1d(np.asarray(getattr(gains, k), dtype=float)) for k in ("C", "Q", "D"))
+    if not (C.ndim == Q.ndim == D.ndim == 1 and C.shape == Q.shape == D.shape):
+        raise ValueError(f"expected one gain set with (n,) fields C, Q, D, got shapes "
+                         f"{C.shape}, {Q.shape}, {D.shape}")
+    return C, Q, D
+
+
+def eq7_poles(gains, dt) -> np.ndarray:
+    """`eq7_sampled_poles` of every coordinate of one gain set (``gains.C``, ``.Q``, ``.D`` of
+    shape (n,)): complex (n, 2) [1/s], row c the poles of coordinate c."""
+    C, Q, D = _per_coordinate(gains)
+    return np.stack([eq7_sampled_poles(C[c], Q[c], D[c], dt) for c in range(C.shape[0])])
+
+
+def eq7_sampled_model(gains, dt, coordinates=None) -> LinearModel:
+    """The closed form of the loop without estimator for every coordinate of one gain set
+    (n of them), as a `LinearModel` of 2n states (``e[c]``, ``v[c]``), the inputs
+    ``d_phi[c]`` and the outputs ``error[c]``, ``u[c]`` (`eq7_sampled_matrices`, block
+    diagonal: with an exact model and a linear map the coordinates decouple). It is the
+    reference of ``linearize(exact_model(plant), gains, Controller(estimator="none",
+    ideal_sensor=True, function_map=...))`` for any n and any full-rank map: the same
+    transfers between these signals. ``coordinates``: n names (default ``phi1 .. phin``).
+    """
+    C, Q, D = _per_coordinate(gains)
+    n = C.shape[0]
+    coords = metrics.coordinate_names(n) if coordinates is None else tuple(coordinates)
+    if len(coords) != n:
+        raise ValueError(f"eq7_sampled_model: {len(coords)} coordinate names for n = {n}")
+    A, B, Cy, Dy = (np.zeros(s) for s in ((2 * n, 2 * n), (2 * n, n), (2 * n, 2 * n), (2 * n, n)))
+    for c in range(n):
+        a, b, cy, dy = eq7_sampled_matrices(C[c], Q[c], D[c], dt)
+        x = [c, n + c]  # e[c], v[c]
+        A[np.ix_(x, x)], B[np.ix_(x, [c])] = a, b
+        Cy[np.ix_([c, n + c], x)], Dy[np.ix_([c, n + c], [c])] = cy, dy  # error[c], u[c]
+    m = LinearModel.from_matrices(
+        A, B, Cy, Dy, dt, inputs=[f"d_phi[{c}]" for c in coords],
+        outputs=[f"error[{c}]" for c in coords] + [f"u[{c}]" for c in coords],
+        states=[f"e[{c}]" for c in coords] + [f"v[{c}]" for c in coords])
+    return dataclasses.replace(m, coordinates=coords, axes=axis_names(n))
 
 
 def _finite(x):
@@ -147,6 +217,7 @@ def summarise(model: LinearModel, freqs=None, *, pad_to: int | None = None) -> d
         "max_pole_real": float(np.max(s.real)) if s.size else -math.inf,
         "stable": bool(np.all(np.abs(np.asarray(p.z)) < 1.0)),
         "coordinates": list(model.coordinates),
+        "axes": list(model.axes),
     }
     names = {"gm": "gain_margin", "gm_db": "gain_margin_db", "gm_up_db": "gain_margin_increase_db",
              "gm_down_db": "gain_margin_decrease_db", "f_pc": "phase_crossover_hz",
@@ -182,7 +253,7 @@ def pole_table_markdown(records: Mapping[str, Mapping[str, dict]], *, delays: bo
 
 def transfers(model: LinearModel, freqs) -> dict[str, np.ndarray]:
     """The per-coordinate (or per-leg) transfers of `fsmc.analysis.frequency` at ``freqs``
-    [Hz], each complex (n_f, 3), from one frequency response of the whole model: ``S``,
+    [Hz], each complex (n_f, n), from one frequency response of the whole model: ``S``,
     ``T``, ``L``, ``disturbance_to_error`` (error[c]/d_phi[c]), ``noise_to_force``
     (force[i]/noise[i]) and ``estimate`` (d_hat[i]/f_dis[i])."""
     h = np.asarray(frequency_response(model, freqs))
@@ -198,23 +269,31 @@ def transfers(model: LinearModel, freqs) -> dict[str, np.ndarray]:
             "noise_to_force": diag("force", "noise"), "estimate": diag("d_hat", "f_dis")}
 
 
-def placements(plant: Plant, gains, g_high: float, g_low: float,
-               **controller_fields) -> dict[str, LinearModel]:
-    """The two DOB placements with one high and two low observer bandwidths, linearised:
-    the function-space DOB with the high bandwidth on the translation z or on the rotation
-    AM3 (``g`` per coordinate), the robot-space DOB with it on leg 1 (``g`` per leg: it
-    cannot give a coordinate a bandwidth of its own), and both references with one
-    bandwidth everywhere (where the placements are the same controller)."""
+def placements(plant: Plant, gains, g_high: float, g_low: float, *, coordinates=None,
+               axes=None, **controller_fields) -> dict[str, LinearModel]:
+    """The two DOB placements with one high and n - 1 low observer bandwidths, linearised:
+    the function-space DOB with the high bandwidth on the first coordinate or on the second
+    (the translation z or the rotation AM3 of the paper's machine; ``g`` per coordinate), the
+    robot-space DOB with it on the first axis (leg 1; ``g`` per axis: it cannot give a
+    coordinate a bandwidth of its own), and both references with one bandwidth everywhere
+    (where the placements are the same controller). A machine of one axis has no second
+    coordinate. ``coordinates``/``axes``: names for the labels and models (`linearize`)."""
     hi, lo = float(g_high), float(g_low)
-    cases = {
-        f"function DOB, g = {hi:g} on z": ("dob_function", (hi, lo, lo)),
-        f"function DOB, g = {hi:g} on AM3": ("dob_function", (lo, hi, lo)),
-        f"robot DOB, g = {hi:g} on leg 1": ("dob_robot", (hi, lo, lo)),
-        f"either DOB, g = {lo:g} everywhere": ("dob_function", (lo, lo, lo)),
-        f"either DOB, g = {hi:g} everywhere": ("dob_function", (hi, hi, hi)),
-    }
+    n = int(np.shape(plant.mass)[-1])
     fields = {"ideal_sensor": True, **controller_fields}
-    return {name: linearize(plant, gains.replace(g=list(g)), Controller(estimator=est, **fields))
+    probe = Controller(**fields)
+    coords = coordinate_names(probe, n) if coordinates is None else tuple(
+        getattr(c, "name", c) for c in coordinates)
+    ax = axis_names(n) if axes is None else tuple(getattr(a, "name", a) for a in axes)
+    one = lambda i: tuple(hi if j == i else lo for j in range(n))
+    cases = {f"function DOB, g = {hi:g} on {coords[0]}": ("dob_function", one(0))}
+    if n > 1:
+        cases[f"function DOB, g = {hi:g} on {coords[1]}"] = ("dob_function", one(1))
+    cases[f"robot DOB, g = {hi:g} on {axis_labels(ax, coords)[0]}"] = ("dob_robot", one(0))
+    cases[f"either DOB, g = {lo:g} everywhere"] = ("dob_function", (lo,) * n)
+    cases[f"either DOB, g = {hi:g} everywhere"] = ("dob_function", (hi,) * n)
+    return {name: linearize(plant, gains.replace(g=list(g)),
+                            Controller(estimator=est, **fields), coordinates=coords, axes=ax)
             for name, (est, g) in cases.items()}
 
 
@@ -240,8 +319,8 @@ def rejection_table(models: Mapping[str, LinearModel], freq: float) -> str:
 
 
 def quantisation_force_rms(model: LinearModel, quantum: float) -> jnp.ndarray:
-    """Predicted RMS leg force [N] (3,) caused by position quantisation alone: the quantiser
-    read as independent white noise of std ``quantum / sqrt(12)`` on each leg's position
+    """Predicted RMS axis force [N] (n,) caused by position quantisation alone: the quantiser
+    read as independent white noise of std ``quantum / sqrt(12)`` on each axis's position
     (valid while the position moves through many quanta between samples or dithers across
     them; the model must have a sensor, ``Controller(ideal_sensor=False)``)."""
     return white_noise_rms(model, model.names("noise"), quantum / math.sqrt(12.0),

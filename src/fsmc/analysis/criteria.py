@@ -9,10 +9,10 @@ differentiable in the gains (and the plant), `jax.jit`-able with the controller 
     >>> ms = jax.vmap(lambda g: crit(plant, g, controller=ctrl))(many_gains)   # (B,)
     >>> grad = jax.grad(lambda g: fsmc.analysis.phase_margin(plant, g, ctrl))(gains)
 
-By default each reduces over the three function coordinates to the worst one (largest Ms,
-smallest margins and bandwidth); ``per_coordinate=True`` returns the (3,) values. Where the
-worst coordinate is tied (equal gains in every coordinate) the gradient of the reduction is
-shared among the tied coordinates. Run them in float64. See `fsmc.analysis.frequency` for how
+By default each reduces over the n function coordinates (n the plant's axes) to the worst
+one (largest Ms, smallest margins and bandwidth); ``per_coordinate=True`` returns the (n,)
+values. Where the worst coordinate is tied (equal gains in every coordinate) the gradient of
+the reduction is shared among the tied coordinates. Run them in float64. See `fsmc.analysis.frequency` for how
 each quantity is defined and computed, and its accuracy.
 """
 
@@ -29,13 +29,15 @@ GAIN_MARGIN_KINDS = ("increase", "decrease", "nearest")
 
 
 def _report(plant, gains, controller, scenario, freqs):
-    return loop_report(linearize(plant, gains, controller, scenario), freqs)
+    model = linearize(plant, gains, controller, scenario)
+    # without freqs, the call of `loop_report(model)`: one compiled program for both
+    return loop_report(model) if freqs is None else loop_report(model, freqs)
 
 
 def peak_sensitivity(plant, gains, controller: Controller = Controller(), scenario=None, *,
                      per_coordinate: bool = False, freqs=None):
     """Peak input sensitivity ``Ms = max_f |S_c(f)|`` (ratio; 1/Ms is the smallest distance
-    of the loop's Nyquist curve from -1): the largest over the coordinates, or (3,)."""
+    of the loop's Nyquist curve from -1): the largest over the coordinates, or (n,)."""
     ms = _report(plant, gains, controller, scenario, freqs).ms
     return ms if per_coordinate else jnp.max(ms)
 
@@ -80,7 +82,7 @@ def max_pole_real(plant, gains, controller: Controller = Controller(), scenario=
                   temperature: float = 0.0):
     """The largest real part [1/s] of the closed loop's continuous-equivalent poles,
     ``log(max |z|) / dt`` (negative: stable; pure delays at z = 0 do not count).
-    ``temperature`` [1/s] > 0: a smooth upper bound within ``temperature * log(n)``,
+    ``temperature`` [1/s] > 0: a smooth upper bound within ``temperature * log(s)`` (s states),
     differentiable also where the dominant pole is repeated (equal gains in every
-    coordinate make each pole threefold)."""
+    coordinate make each pole n-fold)."""
     return spectral_abscissa(linearize(plant, gains, controller, scenario), temperature)

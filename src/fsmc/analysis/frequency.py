@@ -4,6 +4,9 @@ Everything here is a pure JAX function of the model's arrays: differentiable (in
 through `linearize`), `jit`-able, and batched: a model with leading batch axes (from
 ``jax.vmap(linearize)``) is mapped over them, and the results carry the same leading axes.
 Frequencies are in hertz, on the unit circle ``z = exp(j 2 pi f dt)``; poles in rad/s.
+A loop of n axes has n function coordinates: the per-coordinate and per-axis transfers are
+(..., n_f, n) arrays, one column per coordinate (axis) in the model's order
+(``model.coordinates``, ``model.axes``).
 
 **Loops, per function coordinate (loop-at-a-time, broken at the plant input).** With the
 function-space disturbance ``d_phi[c]`` entering at the plant input (leg forces
@@ -94,8 +97,9 @@ def _z(f, dt):
     return jnp.exp(1j * 2.0 * jnp.pi * f * dt)
 
 
-def _response(A, B, C, D, dt, f):
-    """C (zI - A)^-1 B + D at one frequency f [Hz] (complex (p, m))."""
+def response_at(A, B, C, D, dt, f):
+    """``C (zI - A)^-1 B + D`` at one frequency ``f`` [Hz], ``z = exp(j 2 pi f dt)``, from the
+    matrices of one model (complex (p, m); the kernel of `frequency_response`)."""
     n = A.shape[-1]
     z = _z(f, dt)
     x = jnp.linalg.solve(z * jnp.eye(n, dtype=z.dtype) - A.astype(z.dtype), B.astype(z.dtype))
@@ -110,7 +114,7 @@ def frequency_response(model: LinearModel, freqs, inputs=None, outputs=None) -> 
     """
     m = model.select(inputs, outputs) if (inputs is not None or outputs is not None) else model
     f = jnp.atleast_1d(jnp.asarray(freqs, dtype=m.A.dtype))
-    return jax.vmap(lambda fi: _response(m.A, m.B, m.C, m.D, m.dt, fi))(f)
+    return jax.vmap(lambda fi: response_at(m.A, m.B, m.C, m.D, m.dt, fi))(f)
 
 
 def transfer(model: LinearModel, freqs, output: str, input: str) -> jax.Array:
@@ -119,7 +123,7 @@ def transfer(model: LinearModel, freqs, output: str, input: str) -> jax.Array:
 
 
 def _diagonal(model: LinearModel, freqs, out_group: str, in_group: str) -> jax.Array:
-    """(..., n_f, 3): the transfers out_group[k] / in_group[k] for the three entries k."""
+    """(..., n_f, n): the transfers out_group[k] / in_group[k] for the n entries k."""
     ins, outs = model.names(in_group), model.names(out_group, "output")
     h = frequency_response(model, freqs, inputs=ins, outputs=outs)
     return jnp.diagonal(h, axis1=-2, axis2=-1)
@@ -127,7 +131,7 @@ def _diagonal(model: LinearModel, freqs, out_group: str, in_group: str) -> jax.A
 
 def reference_response(model: LinearModel, freqs, output_group: str = "error") -> jax.Array:
     """Response of the outputs of ``output_group`` to a sinusoidal reference of each function
-    coordinate: complex (..., n_f, 3 outputs, 3 coordinates).
+    coordinate: complex (..., n_f, n outputs, n coordinates).
 
     The reference enters through its position, velocity and acceleration channels at once,
     ``H_ref = H_ref + s H_ref_vel + s^2 H_ref_acc`` with ``s = j 2 pi f``. This is exact (not
@@ -145,24 +149,24 @@ def reference_response(model: LinearModel, freqs, output_group: str = "error") -
 
 
 def complementary_sensitivity(model: LinearModel, freqs) -> jax.Array:
-    """``T_c = u[c] / d_phi[c]`` per function coordinate: complex (..., n_f, 3)."""
+    """``T_c = u[c] / d_phi[c]`` per function coordinate: complex (..., n_f, n)."""
     return _diagonal(model, freqs, "u", "d_phi")
 
 
 def sensitivity(model: LinearModel, freqs) -> jax.Array:
-    """Input sensitivity ``S_c = 1 - T_c`` per function coordinate: complex (..., n_f, 3)."""
+    """Input sensitivity ``S_c = 1 - T_c`` per function coordinate: complex (..., n_f, n)."""
     return 1.0 - complementary_sensitivity(model, freqs)
 
 
 def loop_gain(model: LinearModel, freqs) -> jax.Array:
-    """Loop-at-a-time loop gain ``L_c = T_c / (1 - T_c)``: complex (..., n_f, 3)."""
+    """Loop-at-a-time loop gain ``L_c = T_c / (1 - T_c)``: complex (..., n_f, n)."""
     t = complementary_sensitivity(model, freqs)
     return t / (1.0 - t)
 
 
 def disturbance_to_error(model: LinearModel, freqs, legs: bool = False) -> jax.Array:
     """Error per unit disturbance: ``error[c] / d_phi[c]`` [m/(m/s^2)] per coordinate, or
-    with ``legs=True`` the full ``error / f_dis`` [m/N] (..., n_f, 3 coordinates, 3 legs)."""
+    with ``legs=True`` the full ``error / f_dis`` [m/N] (..., n_f, n coordinates, n axes)."""
     if legs:
         return frequency_response(model, freqs, inputs=model.names("f_dis"),
                                   outputs=model.names("error", "output"))
@@ -171,13 +175,13 @@ def disturbance_to_error(model: LinearModel, freqs, legs: bool = False) -> jax.A
 
 def noise_to_force(model: LinearModel, freqs) -> jax.Array:
     """Leg force per unit position noise on the same leg, ``force[i] / noise[i]`` [N/m]:
-    complex (..., n_f, 3). Zero for an ideal sensor."""
+    complex (..., n_f, n). Zero for an ideal sensor."""
     return _diagonal(model, freqs, "force", "noise")
 
 
 def estimate_response(model: LinearModel, freqs) -> jax.Array:
     """The DOB's estimate of a leg disturbance, ``d_hat[i] / f_dis[i]``: complex
-    (..., n_f, 3) (ideally ``g/(s + g)``; zero for "previous" and "none")."""
+    (..., n_f, n) (ideally ``g/(s + g)``; zero for "previous" and "none")."""
     return _diagonal(model, freqs, "d_hat", "f_dis")
 
 
@@ -187,7 +191,8 @@ def estimate_response(model: LinearModel, freqs) -> jax.Array:
 class Poles(NamedTuple):
     """Poles of a model, dominant first (sorted by decreasing |z|).
 
-    ``z``: discrete eigenvalues of A (complex (..., n)); ``s``: continuous equivalents
+    ``z``: discrete eigenvalues of A (complex (..., s), s the number of states); ``s``:
+    continuous equivalents
     ``log(z)/dt`` [1/s] where ``|z| >= z_tol``, ``-inf`` for the pure delays; ``delay``:
     bool, the eigenvalues at ``|z| < z_tol`` (a delay of the loop, or a state that
     duplicates another).
@@ -217,7 +222,7 @@ def spectral_abscissa(model: LinearModel, temperature: float = 0.0) -> jax.Array
     """The largest real part of the continuous-equivalent poles, ``log(max |z|) / dt`` [1/s].
 
     ``temperature`` [1/s] > 0 gives the smooth upper bound ``tau log sum exp(Re s_i / tau)``
-    (within ``tau log n`` of the maximum), differentiable also where the dominant pole is
+    (within ``tau log s`` of the maximum, s states), differentiable also where the dominant pole is
     repeated (identical coordinates); at 0 the exact maximum, differentiable where it is simple.
     """
     z = jnp.linalg.eigvals(model.A)

@@ -32,18 +32,20 @@ Outputs: ``error[c]`` [m] (``phi(q) - phi_ref`` of the true state, the simulator
 ``Trajectory.phi - phi_ref``), ``force[i]`` [N] (applied leg force), ``d_hat[i]`` [N] (the
 DOB's estimate per leg; zero rows for "previous" and "none") and ``u[c]`` [m/s^2] (the applied
 force in function space, ``J F / mass_nominal``: the controller's output at the plant input
-seen in function coordinates, used for the loop-at-a-time sensitivities). Coordinates ``c``
-are ``z``, ``AM3``, ``BM2`` for the paper's map (eq. 26) and ``phi1..3`` otherwise; legs
-``i`` are 0, 1, 2.
+seen in function coordinates, used for the loop-at-a-time sensitivities). The machine has n
+axes (n read from the plant, ``plant.n``) and n function coordinates: coordinates ``c`` are
+``z``, ``AM3``, ``BM2`` for the paper's map (eq. 26) and ``phi1 .. phin`` otherwise, axes
+``i`` are ``0 .. n-1``; ``linearize(..., coordinates=..., axes=...)`` names them otherwise
+(a machine's own names).
 
 **Duplicated states.** With an ideal sensor the loop carries the measured positions and
 velocities next to the true ones, and they are equal at every sample. `linearize` removes
 them (``reduce=True``, the default): the reduced state holds q, qd and the estimator's state,
 and the model is exact on the subspace every trajectory lives in. Without the reduction
 those states are eigenvalues at z = 0 of A. With the (non-ideal) sensor model the measured
-position is one sample of the noise input ahead of the true one: its three modes at z = 0
-are genuine pure delays and stay. Eq. 8 keeps the previous sample's sigma and force: more
-pure delays. `fsmc.analysis.poles` reports discrete poles at |z| < z_tol as delays and
+position is one sample of the noise input ahead of the true one: its n modes at z = 0 (one
+per axis) are genuine pure delays and stay. Eq. 8 keeps the previous sample's sigma and
+force: more pure delays. `fsmc.analysis.poles` reports discrete poles at |z| < z_tol as delays and
 gives continuous equivalents ``log(z)/dt`` only for the others.
 """
 
@@ -63,24 +65,70 @@ from fsmc.model.function_map import EQ26
 from fsmc.model.gains import Gains
 from fsmc.model.plant import Plant
 from fsmc.model.scenario import Scenario
-from fsmc.model.lanes import each, split
+from fsmc.model.lanes import each, split, zeros
+from fsmc.rollout import metrics
 from fsmc.rollout.step import Inputs, Loop, State
-from fsmc.rollout.validate import check_gains, check_plant
+from fsmc.rollout.validate import check_environment, check_gains, check_plant
 
 DEFAULT_DT = 1e-4  # s, the paper's sample time (used when no scenario is given)
-PAPER_COORDINATES = ("z", "AM3", "BM2")
-LEGS = ("0", "1", "2")
+PAPER_COORDINATES = ("z", "AM3", "BM2")  # eq. 26's coordinates, as signal names
 INPUT_GROUPS = ("f_dis", "d_phi", "noise", "ref", "ref_vel", "ref_acc")
 OUTPUT_GROUPS = ("error", "force", "d_hat", "u")
+PER_AXIS = frozenset({"f_dis", "noise", "force", "d_hat"})  # the other groups: per coordinate
 NEWTON_STEPS = 4  # Newton iterations to the fixed point before the one that linearises there
 
 
-def coordinate_names(controller: Controller) -> tuple[str, str, str]:
-    """``("z", "AM3", "BM2")`` for the paper's map (eq. 26), else ``("phi1", "phi2", "phi3")``."""
+def is_paper_map(function_map) -> bool:
+    """Whether ``function_map`` is the paper's eq. 26 (a linear (3, 3) map equal to `EQ26`)."""
+    fm = function_map
+    return bool(fm.is_linear and np.shape(fm.matrix) == np.shape(EQ26)
+                and np.allclose(np.asarray(fm.matrix), np.asarray(EQ26)))
+
+
+def coordinate_names(controller: Controller, n: int | None = None) -> tuple[str, ...]:
+    """Default names of the function coordinates: ``("z", "AM3", "BM2")`` for the paper's
+    map (eq. 26), else ``phi1 .. phin`` (`fsmc.rollout.metrics.coordinate_names`). ``n``:
+    the number of coordinates (default: the size of a linear map; needed for a nonlinear one)."""
     fm = controller.function_map
-    if fm.is_linear and np.allclose(np.asarray(fm.matrix), np.asarray(EQ26)):
+    if is_paper_map(fm):
         return PAPER_COORDINATES
-    return ("phi1", "phi2", "phi3")
+    n = fm.n if n is None else int(n)
+    if n is None:
+        raise ValueError("coordinate_names: a nonlinear function map needs n, the number of axes")
+    return metrics.coordinate_names(n)
+
+
+def axis_names(n: int) -> tuple[str, ...]:
+    """Default names of n axes as they appear in signal names: ``"0" .. "n-1"``
+    (``f_dis[0]``, ``force[2]``)."""
+    return tuple(str(i) for i in range(int(n)))
+
+
+def axis_labels(axes, coordinates=()) -> tuple[str, ...]:
+    """Names of the axes for figures and tables: ``leg 1 .. leg 3`` for the paper's
+    machine, ``axis 1 .. axis n`` for default names (`axis_names`), else the names."""
+    axes = tuple(axes)
+    if axes != axis_names(len(axes)):
+        return axes
+    word = "leg" if tuple(coordinates) == PAPER_COORDINATES else "axis"
+    return tuple(f"{word} {i + 1}" for i in range(len(axes)))
+
+
+def _names(value, n: int, what: str, default) -> tuple[str, ...]:
+    """``value`` (n distinct non-empty strings) as a tuple, or ``default`` when None."""
+    if value is None:
+        return tuple(default)
+    if isinstance(value, str):
+        raise ValueError(f"linearize {what} must be a sequence of {n} names, got the string "
+                         f"{value!r}")
+    names = tuple(getattr(v, "name", v) for v in value)  # strings, or objects with a .name
+    if len(names) != n:
+        raise ValueError(f"linearize {what} has {len(names)} names but the plant has n = {n} axes")
+    if not all(isinstance(v, str) and v for v in names):
+        raise ValueError(f"linearize {what} must be non-empty strings, got {list(names)!r}")
+    if len(set(names)) != n:
+        raise ValueError(f"linearize {what} must be distinct, got {list(names)!r}")
+    return names
 
 
 def _group_of(name: str) -> str:
@@ -92,9 +140,11 @@ class LinearModel:
     """A discrete-time state-space model ``(A, B, C, D, dt)`` with named inputs, outputs and
     states (a JAX pytree: the arrays are leaves, the names static).
 
-    ``A`` (..., n, n), ``B`` (..., n, m), ``C`` (..., p, n), ``D`` (..., p, m), ``dt`` (...):
-    a batch of models (from ``jax.vmap(linearize)``) has leading axes on every array; the
-    functions of `fsmc.analysis` map over them.
+    ``A`` (..., s, s), ``B`` (..., s, m), ``C`` (..., p, s), ``D`` (..., p, m), ``dt`` (...)
+    for s states, m inputs and p outputs: a batch of models (from ``jax.vmap(linearize)``) has
+    leading axes on every array; the functions of `fsmc.analysis` map over them.
+    ``coordinates`` and ``axes``: the names of the n function coordinates and n axes of a
+    linearised loop (the bracketed part of its signal names, ``error[z]``, ``f_dis[0]``).
 
     Example:
         >>> model = fsmc.linearize(plant, gains, controller=ctrl)
@@ -111,10 +161,17 @@ class LinearModel:
     outputs: tuple[str, ...] = ()
     states: tuple[str, ...] = ()
     coordinates: tuple[str, ...] = PAPER_COORDINATES
+    axes: tuple[str, ...] = ()
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
         return tuple(jnp.shape(self.A)[:-2])
+
+    @property
+    def n_axes(self) -> int:
+        """The machine's number of axes n (= function coordinates); 0 for a model built from
+        matrices."""
+        return len(self.coordinates)
 
     @property
     def n_states(self) -> int:
@@ -199,21 +256,21 @@ class LinearModel:
         return cls(A, B, C, D, jnp.asarray(dt, dtype=float),
                    tuple(inputs or (f"u[{j}]" for j in range(m))),
                    tuple(outputs or (f"y[{i}]" for i in range(p))),
-                   tuple(states or (f"x[{k}]" for k in range(n))), ())
+                   tuple(states or (f"x[{k}]" for k in range(n))), (), ())
 
 
 jax.tree_util.register_dataclass(
     LinearModel, data_fields=["A", "B", "C", "D", "dt"],
-    meta_fields=["inputs", "outputs", "states", "coordinates"])
+    meta_fields=["inputs", "outputs", "states", "coordinates", "axes"])
 
 
 class OperatingPoint(NamedTuple):
     """Where to linearise: the leg reference held at ``q_ref`` [m] and moving at the constant
     leg velocity ``qd_ref`` [m/s], under a constant leg disturbance ``f_dis`` [N] (each
-    broadcast to (3,)). The loop's state is the fixed point of the step there (found by
-    Newton's method on the step itself), so gravity, friction and a constant load shape the
-    operating point. A moving reference needs a linear map and no environment: the loop is
-    then the same at every sample up to a shift of all positions.
+    broadcast to (n,), n the plant's axes). The loop's state is the fixed point of the step
+    there (found by Newton's method on the step itself), so gravity, friction and a constant
+    load shape the operating point. A moving reference needs a linear map and no
+    environment: the loop is then the same at every sample up to a shift of all positions.
 
     Default: at rest on a zero reference, no disturbance.
     """
@@ -230,11 +287,9 @@ def _is_zero(x) -> bool:
     return bool(np.all(np.asarray(x) == 0))
 
 
-def _legs(x, dtype) -> tuple:
-    return split(jnp.broadcast_to(jnp.asarray(x, dtype), (3,)))
-
-
-def _state_names(state: State, controller: Controller) -> tuple[str, ...]:
+def _state_names(state: State, controller: Controller, n: int) -> tuple[str, ...]:
+    """Names of the flattened state, ``q[0] .. q[n-1]``, ``qd[..]``, the estimator's (one per
+    axis or coordinate, by index)."""
     est_names = {"previous": ("F_prev", "sigma_prev"), "dob_function": ("z_phi",),
                  "dob_robot": ("z_leg",), "none": ()}[controller.estimator]
     names = []
@@ -242,37 +297,43 @@ def _state_names(state: State, controller: Controller) -> tuple[str, ...]:
         value = getattr(state, field)
         if value is None:
             continue
-        if field == "est":
-            leaves = jax.tree_util.tree_leaves(value)
-            groups = est_names if len(est_names) * 3 == len(leaves) else tuple(
-                f"est{j}" for j in range(len(leaves) // 3))
+        leaves = jax.tree_util.tree_leaves(value)
+        if field == "est" and len(leaves) % n == 0:
+            groups = est_names if len(est_names) * n == len(leaves) else tuple(
+                f"est{j}" for j in range(len(leaves) // n))
             for g in groups:
-                names += [f"{g}[{i}]" for i in range(3)]
+                names += [f"{g}[{i}]" for i in range(n)]
         else:
-            names += [f"{field}[{i}]" for i in range(len(jax.tree_util.tree_leaves(value)))]
+            names += [f"{field}[{i}]" for i in range(len(leaves))]
     return tuple(names)
 
 
-def _io_names(coords) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    per = {"f_dis": LEGS, "d_phi": coords, "noise": LEGS, "ref": coords, "ref_vel": coords,
-           "ref_acc": coords, "error": coords, "force": LEGS, "d_hat": LEGS, "u": coords}
-    ins = tuple(f"{g}[{c}]" for g in INPUT_GROUPS for c in per[g])
-    outs = tuple(f"{g}[{c}]" for g in OUTPUT_GROUPS for c in per[g])
+def io_names(coordinates, axes) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The input and output names of a linearised loop with these coordinate and axis names
+    (`INPUT_GROUPS`, `OUTPUT_GROUPS`; the groups of `PER_AXIS` per axis, the others per
+    coordinate)."""
+    per = lambda g: axes if g in PER_AXIS else coordinates
+    ins = tuple(f"{g}[{c}]" for g in INPUT_GROUPS for c in per(g))
+    outs = tuple(f"{g}[{c}]" for g in OUTPUT_GROUPS for c in per(g))
     return ins, outs
 
 
 def linearize(plant: Plant, gains: Gains, controller: Controller = Controller(),
               scenario: Scenario | None = None, environment=None,
-              at: OperatingPoint | None = None, *, reduce: bool = True) -> LinearModel:
+              at: OperatingPoint | None = None, *, reduce: bool = True, coordinates=None,
+              axes=None) -> LinearModel:
     """The exact discrete-time linearisation of the closed loop (`LinearModel`).
 
-    ``plant``, ``gains``: one configuration (vmap this function over a batch of gain sets;
-    gradients with respect to any field flow through). ``controller``: static choices (its
-    estimator, reaching law, saturation, sensor, map, DOB discretisation). ``scenario``:
+    ``plant``, ``gains``: one configuration of n axes (n = ``plant.n``; vmap this function
+    over a batch of gain sets; gradients with respect to any field flow through).
+    ``controller``: static choices (its estimator, reaching law, saturation, sensor, map, DOB
+    discretisation); its map must act on n axes. ``scenario``:
     only its sample time ``dt`` and RK4 substeps ``n_sub`` are used (default 1e-4 s, 1).
     ``environment``: an `fsmc.Environment` in contact at the operating point, or None.
     ``at``: the `OperatingPoint` (default: at rest on a zero reference). The quantiser is
-    the identity and the sensor noise an input (module docstring).
+    the identity and the sensor noise an input (module docstring). ``coordinates``,
+    ``axes``: n names each for the signal names (strings, or objects with a ``.name``, such
+    as a machine's; default `coordinate_names` and `axis_names`).
 
     The linearisation is `jax.jacfwd` of `Loop.step` at the fixed point: its transfer
     functions equal the steady-state response of `fsmc.simulate` to small sinusoids
@@ -286,8 +347,12 @@ def linearize(plant: Plant, gains: Gains, controller: Controller = Controller(),
     """
     if not isinstance(controller, Controller):
         raise ValueError(f"controller must be a fsmc.Controller, got {type(controller).__name__}")
-    check_plant(plant)
-    check_gains(gains)
+    n = check_plant(plant)
+    check_gains(gains, n=n)
+    check_environment(environment, n)
+    controller.function_map.check_size(n)
+    coords = _names(coordinates, n, "coordinates", coordinate_names(controller, n))
+    axes = _names(axes, n, "axes", axis_names(n))
     at = OperatingPoint() if at is None else at
     if not isinstance(at, OperatingPoint):
         raise ValueError(f"at must be a fsmc.analysis.OperatingPoint or None, got {type(at).__name__}")
@@ -298,28 +363,43 @@ def linearize(plant: Plant, gains: Gains, controller: Controller = Controller(),
         raise ValueError("linearize: a moving operating point (at.qd_ref != 0) needs a linear "
                          "function map and no environment")
     dtype = jnp.result_type(float)
-    at = OperatingPoint(*(jnp.broadcast_to(jnp.asarray(x, dtype), (3,)) for x in at))
-    return _linearize(plant, gains, jnp.asarray(dt, dtype), environment, at, controller, n_sub,
-                      reduce, moving)
+    try:
+        at = OperatingPoint(*(jnp.broadcast_to(jnp.asarray(x, dtype), (n,)) for x in at))
+    except (TypeError, ValueError):
+        raise ValueError(f"linearize: the operating point's q_ref, qd_ref and f_dis must be "
+                         f"numbers or ({n},) arrays for the plant's n = {n} axes, got "
+                         f"shapes {[np.shape(x) for x in at]}") from None
+    if not controller.function_map.is_linear and not isinstance(at.q_ref, jax.core.Tracer):
+        controller.function_map.check_rank_at(at.q_ref)
+    model = _linearize(plant, gains, jnp.asarray(dt, dtype), environment, at, controller, n_sub,
+                       reduce, moving)
+    if (coords, axes) == (model.coordinates, model.axes):
+        return model
+    # named outside the compiled program: one program for every naming
+    inputs, outputs = io_names(coords, axes)
+    return dataclasses.replace(model, inputs=inputs, outputs=outputs, coordinates=coords, axes=axes)
 
 
 @fast_jit(static_argnames=("controller", "n_sub", "reduce", "moving"))
 def _linearize(plant, gains, dt, environment, at, controller, n_sub, reduce, moving):
+    """The model with the default names (`coordinate_names`, `axis_names`)."""
     dtype = jnp.result_type(float)
     fm = controller.function_map
+    n_ax = int(jnp.shape(at.q_ref)[-1])
+    coords, axes = coordinate_names(controller, n_ax), axis_names(n_ax)
 
     # The loop of the simulator, for a two-sample scenario without random disturbance.
-    zeros = np.zeros((2, 3))
-    sc = Scenario.from_arrays(dt, zeros, zeros, zeros, zeros, n_sub=n_sub)
+    signal = np.zeros((2, n_ax))
+    sc = Scenario.from_arrays(dt, signal, signal, signal, signal, n_sub=n_sub)
     plant = plant.replace(quantum=0.0, pos_noise=0.0)
     loop = Loop.of(controller, sc, environment)
     p = loop.prepare(plant, gains, sc, jax.random.key(0), environment)
 
-    q_op, v_op, f_op = (_legs(x, dtype) for x in (at.q_ref, at.qd_ref, at.f_dis))
-    zero3 = tuple(jnp.zeros((), dtype) for _ in range(3))
+    q_op, v_op, f_op = (split(x) for x in (at.q_ref, at.qd_ref, at.f_dis))
+    zero = zeros(n_ax, (), dtype)
     phi_op = fm.phi(q_op)
     phid_op = fm.velocity(q_op, v_op)
-    phidd_op = fm.acceleration(q_op, v_op, zero3)
+    phidd_op = fm.acceleration(q_op, v_op, zero)
     mn = p.plant["mass_nominal"]
 
     # Initial guess of the fixed point: the simulator's own initial state on the reference.
@@ -332,10 +412,10 @@ def _linearize(plant, gains, dt, environment, at, controller, n_sub, reduce, mov
     else:
         project = embed = lambda s: s
     x0, unravel = ravel_pytree(project(state0))
-    n = x0.shape[0]
-    names_in, names_out = _io_names(coordinate_names(controller))
+    n = x0.shape[0]  # states
+    names_in, names_out = io_names(coords, axes)
     m = len(names_in)
-    states = _state_names(project(state0), controller)
+    states = _state_names(project(state0), controller, n_ax)
 
     # The shift of a moving operating point over one sample: every position moves by v dt.
     shift_state = project(jax.tree_util.tree_map(jnp.zeros_like, state0))._replace(
@@ -347,14 +427,15 @@ def _linearize(plant, gains, dt, environment, at, controller, n_sub, reduce, mov
     def closed_loop(x, u):
         """One sample of the loop in deviation-free coordinates: (x_next - shift, y)."""
         s = embed(unravel(x))
-        f_dis, d_phi, noise, r, rv, ra = (tuple(u[3 * j + i] for i in range(3)) for j in range(6))
+        f_dis, d_phi, noise, r, rv, ra = (tuple(u[n_ax * j + i] for i in range(n_ax))
+                                          for j in range(len(INPUT_GROUPS)))
         f_fun = each(lambda mi, v: mi * v, mn, fm.to_robot(q_op, d_phi))
         inputs = Inputs(
             k=jnp.int32(1), q_ref=q_op,
             phi_ref=each(lambda a, b: a + b, phi_op, r),
             phid_ref=each(lambda a, b: a + b, phid_op, rv),
             phidd_ref=each(lambda a, b: a + b, phidd_op, ra),
-            f_dis=each(lambda a, b, c: a + b + c, f_op, f_dis, f_fun), f_ref=zero3)
+            f_dis=each(lambda a, b, c: a + b + c, f_op, f_dis, f_fun), f_ref=zero)
         # the noise input adds to the measurement that ends the sample, before the
         # (identity) quantiser
         new, sample = loop.step(p, s, inputs, sensor_noise=None if ideal else noise)
@@ -386,5 +467,5 @@ def _linearize(plant, gains, dt, environment, at, controller, n_sub, reduce, mov
     A, B = Ax[:, :n], Ax[:, n:]
     C, D = yx[:, :n], yx[:, n:]
     return LinearModel(A, B, C, D, jnp.asarray(dt, dtype), names_in, names_out, states,
-                       coordinate_names(controller))
+                       coords, axes)
 

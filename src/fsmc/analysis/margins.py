@@ -11,7 +11,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from fsmc.analysis.frequency import MAX_CROSSINGS, NEWTON, _response, batched, frequency_grid
+from fsmc.analysis.frequency import MAX_CROSSINGS, NEWTON, batched, frequency_grid, response_at
 from fsmc.analysis.linear import LinearModel
 
 # --- crossings on a grid, refined -------------------------------------------------------------
@@ -127,7 +127,7 @@ def _analyse(m: LinearModel, logf, open_loop: bool) -> LoopReport:
     # 1. the grid, with the Nyquist frequency as an extra last point (no gradient)
     xs = jnp.append(logf, x_nyq)
     hg = jax.vmap(lambda x: jnp.diagonal(
-        _response(frozen.A, frozen.B, frozen.C, frozen.D, frozen.dt, jnp.exp(x))))(xs)
+        response_at(frozen.A, frozen.B, frozen.C, frozen.D, frozen.dt, jnp.exp(x))))(xs)
     zero = jnp.zeros_like(hg)
     Lg, _, Sg, _, _ = _loop_terms(hg, zero, zero, open_loop)  # (n + 1, nl)
 
@@ -230,7 +230,8 @@ def _grid(model: LinearModel, freqs):
 @batched()
 def loop_report(model: LinearModel, freqs=None) -> LoopReport:
     """`LoopReport` (margins, peak sensitivity, bandwidth) of each function coordinate's loop,
-    ``T_c = u[c]/d_phi[c]``, ``S_c = 1 - T_c``, ``L_c = T_c/S_c``: (..., 3) arrays.
+    ``T_c = u[c]/d_phi[c]``, ``S_c = 1 - T_c``, ``L_c = T_c/S_c``: (..., n) arrays, one entry
+    per coordinate (``model.coordinates``).
     ``freqs``: the search grid [Hz] (default `frequency_grid`)."""
     m = model.select(model.names("d_phi"), model.names("u", "output"))
     return _analyse(m, _grid(model, freqs), open_loop=False)
@@ -260,7 +261,7 @@ class Margins(NamedTuple):
 
 
 def margins(model: LinearModel, freqs=None) -> Margins:
-    """Gain and phase margins of each coordinate's loop ``L_c`` ((..., 3) arrays)."""
+    """Gain and phase margins of each coordinate's loop ``L_c`` ((..., n) arrays)."""
     r = loop_report(model, freqs)
     return Margins(r.gm, r.gm_db, r.gm_up_db, r.gm_down_db, r.f_pc, r.pm, r.f_gc)
 

@@ -2,14 +2,17 @@
 discretisation and gain set.
 
 `run_analysis` linearises the loop (`fsmc.linearize`: the simulator's own step, at rest) for
-each configuration and gain set and writes to ``out_dir``:
+each configuration and gain set, for a machine of any n axes (n from the plant; the
+coordinate and axis names of the study's machine where it has its own map), and writes to
+``out_dir``:
 
 - ``analysis.json``: settings, and per gain set and configuration the continuous-equivalent
   poles, the number of pure delays, and per function coordinate the gain and phase margins,
   the peak sensitivity and the bandwidth (`fsmc.analysis.compare.summarise`); for each gain
-  set the sampled-data poles of eq. 7 (closed form). Valid JSON: infinite margins (no
-  crossover) and missing frequencies are ``null``;
-- ``analysis.md``: the pole table and a margins table;
+  set the sampled-data poles of eq. 7 per coordinate (closed form). Valid JSON: infinite
+  margins (no crossover) and missing frequencies are ``null``;
+- ``analysis.md``: the pole table and a margins table (a row per coordinate, coordinates with
+  the same margins in one row);
 - per gain set: ``bode_S_<set>.png``, ``bode_T_<set>.png``, ``bode_disturbance_error_<set>.png``
   (magnitude and phase per coordinate, every configuration) and ``poles_<set>.png``.
 
@@ -33,21 +36,31 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from fsmc.analysis import compare
-from fsmc.analysis.linear import linearize
+from fsmc.analysis.linear import is_paper_map, linearize
 from fsmc.model.controller import Controller
-from fsmc.model.gains import Gains, paper_gains
+from fsmc.model.function_map import FunctionMap
+from fsmc.model.gains import Gains
 from fsmc.model.plant import Plant, paper_plant
 
 DEFAULT_OUT = "results/analyze"
-PAD_STATES = 18  # the largest loop of the four estimators (eq. 8 with the sensor model)
+# States per axis of the largest loop of the four estimators (eq. 8 with the sensor model:
+# q, qd, q_meas, qd_meas, F_prev, sigma_prev): every model is padded to 6 n states
+PAD_STATES_PER_AXIS = 6
 FIGURE_KINDS = {"S": "bode_S", "T": "bode_T", "disturbance_to_error": "bode_disturbance_error"}
 
 
-def default_gain_sets() -> dict[str, Gains]:
-    """The paper's gains and two fast sets (where the DOB's discretisation matters)."""
-    return {"paper (C 30, D 50, g 500)": paper_gains(),
-            "C 400, D 600, g 2200": paper_gains(C=400.0, D=600.0, g=2200.0),
-            "C 400, D 600, g 2000": paper_gains(C=400.0, D=600.0, g=2000.0)}
+def pad_states(n: int) -> int:
+    """The number of states every model of an n-axis machine is padded to (one compiled
+    analysis for every estimator)."""
+    return PAD_STATES_PER_AXIS * int(n)
+
+
+def default_gain_sets(n: int = 3) -> dict[str, Gains]:
+    """The paper's gains and two fast sets (where the DOB's discretisation matters), for n
+    coordinates (`fsmc.Gains.create`; n = 3: `fsmc.paper_gains`)."""
+    return {"paper (C 30, D 50, g 500)": Gains.create(n),
+            "C 400, D 600, g 2200": Gains.create(n, C=400.0, D=600.0, g=2200.0),
+            "C 400, D 600, g 2000": Gains.create(n, C=400.0, D=600.0, g=2000.0)}
 
 
 def slug(name: str) -> str:
@@ -67,11 +80,13 @@ def _labelled(controllers) -> dict[str, Controller]:
     return out
 
 
-def load_gains(path) -> dict[str, Gains]:
-    """Gain sets from a JSON file: ``{"gains": {field: [3 values], ...}}`` (one set, named after
-    the file), or the ``result.json`` of ``fsmc tune``, whose ``"gains"`` maps set names
-    (``paper``, ``random_search``, ``tuned``) to such mappings. Missing fields take the
-    paper's values; an unknown field or a bad value is a `ValueError` naming it."""
+def load_gains(path, n: int = 3) -> dict[str, Gains]:
+    """Gain sets of n coordinates from a JSON file: ``{"gains": {field: [n values], ...}}``
+    (one set, named after the file; a number stands for n equal values), or the
+    ``result.json`` of ``fsmc tune``, whose ``"gains"`` maps set names (``paper``,
+    ``random_search``, ``tuned``) to such mappings. Missing fields take the default values
+    (`fsmc.Gains.create`, the paper's); an unknown field or a bad value is a `ValueError`
+    naming it."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
@@ -88,73 +103,106 @@ def load_gains(path) -> dict[str, Gains]:
             raise ValueError(f"--gains {path}: set {name!r} has no gain {unknown[0]!r}; "
                              f"gains are {sorted(Gains.specs())}")
         try:
-            out[str(name)] = paper_gains(**{k: np.asarray(v, dtype=float) for k, v in fields.items()})
+            out[str(name)] = Gains.create(n, **{k: np.asarray(v, dtype=float)
+                                                for k, v in fields.items()})
         except (TypeError, ValueError) as err:
             raise ValueError(f"--gains {path}: set {name!r}: {err}") from None
         for k in fields:
             v = np.asarray(getattr(out[str(name)], k))
-            if v.shape != (3,) or not np.all(np.isfinite(v)):
-                raise ValueError(f"--gains {path}: set {name!r} field {k!r} must be 3 finite "
+            if v.shape != (n,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"--gains {path}: set {name!r} field {k!r} must be {n} finite "
                                  f"numbers, got {fields[k]!r}")
     return out
 
 
+def _grouped(names, cells) -> list[tuple[str, object]]:
+    """``[(names joined, cell), ...]``: the coordinates whose cells are equal, in one entry
+    (in the order of their first appearance)."""
+    groups: dict = {}
+    for name, cell in zip(names, cells):
+        groups.setdefault(cell, []).append(str(name))
+    return [(", ".join(v), k) for k, v in groups.items()]
+
+
 def _margins_table(records) -> str:
-    head = ("| gain set | configuration | phase margin [deg] | gain margin, increase [dB] "
-            "| gain margin, decrease [dB] | Ms | bandwidth [Hz] |")
-    rows = [head, "|" + "---|" * 7]
+    head = ("| gain set | configuration | coordinates | phase margin [deg] "
+            "| gain margin, increase [dB] | gain margin, decrease [dB] | Ms | bandwidth [Hz] |")
+    rows = [head, "|" + "---|" * 8]
     fmt = lambda v, p=1: "none" if v is None or not math.isfinite(v) else f"{v:.{p}f}"
     for gset, by_cfg in records.items():
         for cfg, r in by_cfg.items():
-            c = 0  # the translation; the table in analysis.json has every coordinate
-            rows.append(f"| {gset} | `{cfg}` | {fmt(float(r['phase_margin_deg'][c]))} | "
-                        f"{fmt(float(r['gain_margin_increase_db'][c]))} | "
-                        f"{fmt(float(r['gain_margin_decrease_db'][c]))} | "
-                        f"{fmt(float(r['peak_sensitivity'][c]), 3)} | "
-                        f"{fmt(float(r['bandwidth_hz'][c]))} |")
+            cells = [(fmt(float(r["phase_margin_deg"][c])),
+                      fmt(float(r["gain_margin_increase_db"][c])),
+                      fmt(float(r["gain_margin_decrease_db"][c])),
+                      fmt(float(r["peak_sensitivity"][c]), 3), fmt(float(r["bandwidth_hz"][c])))
+                     for c in range(len(r["coordinates"]))]
+            for names, cell in _grouped(r["coordinates"], cells):
+                rows.append(f"| {gset} | `{cfg}` | {names} | " + " | ".join(cell) + " |")
     return "\n".join(rows)
+
+
+def _eq7_text(eq7, coordinates) -> str:
+    parts = []
+    for g, poles in eq7.items():
+        groups = _grouped(coordinates, [compare.format_poles(p) for p in poles])
+        parts.append(f"{g}: " + "; ".join(f"{text} ({names})" for names, text in groups))
+    return "; ".join(parts)
 
 
 def run_analysis(out_dir=DEFAULT_OUT, gains_sets: Mapping[str, Gains] | None = None,
                  plant: Plant | None = None, controllers=None, progress: bool = True, *,
-                 x64: bool = True, figures: bool = True) -> dict:
+                 x64: bool = True, figures: bool = True, function_map: FunctionMap | None = None,
+                 coordinates=None, axes=None) -> dict:
     """Linearise and analyse every (gain set, controller); write figures, ``analysis.json``
     and ``analysis.md`` to ``out_dir``; return what ``analysis.json`` holds (plus ``files``).
 
-    ``gains_sets``: ``{name: Gains}`` (default `default_gain_sets`); ``plant`` (default the
-    paper plant with the controller's own model, `fsmc.analysis.compare.exact_model`);
+    ``plant`` (default the paper plant with the controller's own model,
+    `fsmc.analysis.compare.exact_model`): a machine of n axes (``plant.n``);
+    ``gains_sets``: ``{name: Gains}`` of n coordinates (default `default_gain_sets` of n);
     ``controllers``: ``{label: Controller}`` or Controllers (default every estimator and DOB
-    discretisation with an ideal sensor, `fsmc.analysis.compare.configurations`).
+    discretisation with an ideal sensor, `fsmc.analysis.compare.configurations`, with
+    ``function_map``: default the paper's eq. 26 for n = 3, the identity for other n).
+    ``coordinates``, ``axes``: n names each for the models' signals and the figures
+    (default `fsmc.analysis.coordinate_names`, `fsmc.analysis.axis_names`).
     """
     from fsmc.viz import analysis_plots as aplots  # matplotlib only where figures are drawn
 
     start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    sets = dict(default_gain_sets() if gains_sets is None else gains_sets)
-    if not sets:
-        raise ValueError("run_analysis needs at least one gain set")
-    ctrls = _labelled(controllers)
     files: list[str] = []
     records: dict[str, dict[str, dict]] = {}
     eq7: dict[str, list] = {}
     with jax.enable_x64(x64):
         plant = compare.exact_model(paper_plant()) if plant is None else plant.replace()
+        n = int(np.shape(plant.mass)[-1])
+        sets = dict(default_gain_sets(n) if gains_sets is None else gains_sets)
+        if not sets:
+            raise ValueError("run_analysis needs at least one gain set")
+        if controllers is None:
+            fm = function_map
+            if fm is None and Controller().function_map.n != n:
+                fm = FunctionMap.identity(n)  # the default map (eq. 26) is for three legs
+            ctrls = compare.configurations(**({} if fm is None else {"function_map": fm}))
+        else:
+            ctrls = _labelled(controllers)
         jobs = [(g, c) for g in sets for c in ctrls]
         bar = tqdm(jobs, desc="fsmc analyze", unit="config", disable=not progress)
         models = {g: {} for g in sets}
         for gname, cname in bar:  # the linearisations (one compilation per controller)
             bar.set_postfix_str(f"{gname}: {cname}")
-            model = linearize(plant, sets[gname].replace(), controller=ctrls[cname])
+            model = linearize(plant, sets[gname].replace(), controller=ctrls[cname],
+                              coordinates=coordinates, axes=axes)
             models[gname][cname] = model
             # padded to one size: one compiled analysis for every estimator
             records.setdefault(gname, {})[cname] = compare.summarise(
-                model, pad_to=max(PAD_STATES, model.n_states))
+                model, pad_to=max(pad_states(n), model.n_states))
         bar.close()
+        first = next(iter(next(iter(models.values())).values()))
+        coords, axis_names = first.coordinates, first.axes
         for gname, gains in sets.items():
             dt = float(next(iter(models[gname].values())).dt)
-            C, Q, D = (np.asarray(getattr(gains, k), dtype=float) for k in ("C", "Q", "D"))
-            eq7[gname] = [compare.eq7_sampled_poles(C[c], Q[c], D[c], dt) for c in range(3)]
+            eq7[gname] = list(compare.eq7_poles(gains, dt))  # per coordinate
         if figures:
             for gname, by_cfg in models.items():
                 s = slug(gname)
@@ -175,6 +223,7 @@ def run_analysis(out_dir=DEFAULT_OUT, gains_sets: Mapping[str, Gains] | None = N
             "controllers": {k: {"estimator": c.estimator, "dob_discretisation": c.dob_discretisation,
                                 "reaching": c.reaching, "saturation": c.saturation,
                                 "ideal_sensor": c.ideal_sensor} for k, c in ctrls.items()},
+            "n": n, "coordinates": list(coords), "axes": list(axis_names),
             "operating_point": "at rest on a zero reference; quantiser as identity",
             "dtype": "float64" if x64 else "float32", "jax": jax.__version__,
             "python": platform.python_version(),
@@ -189,9 +238,9 @@ def run_analysis(out_dir=DEFAULT_OUT, gains_sets: Mapping[str, Gains] | None = N
           "continuous equivalents log(z)/dt [1/s], each shown once with its multiplicity; "
           "'at z = 0' counts pure delays.", "",
           compare.pole_table_markdown({c: {g: records[g][c] for g in sets} for c in ctrls}), "",
-          "Sampled-data poles of eq. 7 (no estimator, closed form, translation): " + "; ".join(
-              f"{g}: {compare.format_poles(p[0])}" for g, p in eq7.items()), "",
-          "## Margins of the translation's loop (loop-at-a-time, at the plant input)", "",
+          "Sampled-data poles of eq. 7 (no estimator, closed form, per coordinate): "
+          + _eq7_text(eq7, coords), "",
+          "## Margins of each coordinate's loop (loop-at-a-time, at the plant input)", "",
           _margins_table(records), ""]
     (out / "analysis.md").write_text("\n".join(md))
     files += ["analysis.json", "analysis.md"]
@@ -214,7 +263,7 @@ def add_parser(subparsers) -> None:
                    help="a study (TOML) whose plant and start gains to analyse (with --plant "
                    "study, the default when a study is given)")
     p.add_argument("--gains", default=None, metavar="FILE",
-                   help="JSON file with a 'gains' mapping {field: [3 values]}, or a tune job's "
+                   help="JSON file with a 'gains' mapping {field: [n values]}, or a tune job's "
                    "result.json (its paper, random_search and tuned sets); default: the paper "
                    "gains and C 400, D 600, g 2200 and 2000")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
@@ -230,25 +279,64 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=_run, parser=p)
 
 
+def _names_of(source, attribute: str):
+    """``source.<attribute>`` (a method or a sequence of names) as a tuple, or None."""
+    value = getattr(source, attribute, None)
+    if callable(value):
+        value = value()
+    if value is None or isinstance(value, str):
+        return None
+    return tuple(getattr(v, "name", v) for v in value)
+
+
+def study_system(st) -> tuple[FunctionMap | None, tuple | None, tuple | None]:
+    """``(function_map, coordinates, axes)`` of a study for the analysis: its controller's
+    map, and the coordinate and axis names of the system it describes (its machine,
+    ``Study.machine()``, or names that the map carries, where either has them) unless the map
+    is the paper's eq. 26, whose loops keep the names ``z``, ``AM3``, ``BM2``. None: the
+    defaults (`fsmc.analysis.coordinate_names`, `fsmc.analysis.axis_names`)."""
+    if st is None:
+        return None, None, None
+    fm = st.controller().function_map
+    if is_paper_map(fm):
+        return fm, None, None
+    machine = getattr(st, "machine", None)
+    if callable(machine):
+        machine = machine()
+    coords = axes = None
+    for source in (machine, fm):
+        if source is None:
+            continue
+        coords = coords or _names_of(source, "coordinate_names")
+        axes = axes or _names_of(source, "axis_names")
+    return fm, coords, axes
+
+
 def _run(args) -> int:
     st = None
     kind = args.plant or ("study" if args.study else "exact")
     try:
-        sets = load_gains(args.gains) if args.gains else None
         if args.study is not None:
             from fsmc.studies import study as fstudy
 
             st = fstudy.load(args.study)
-            if sets is None:
-                sets = {f"start gains of {Path(args.study).stem}": st.gains0()}
         elif kind == "study":
             raise ValueError("--plant study needs a STUDY")
+        n = int(np.shape((st.plant() if st is not None else paper_plant()).mass)[-1])
+        sets = load_gains(args.gains, n) if args.gains else None
+        if sets is None and st is not None:
+            sets = {f"start gains of {Path(args.study).stem}": st.gains0()}
     except ValueError as err:
         args.parser.error(str(err))
+    fm, coords, axes = study_system(st)
     with jax.enable_x64(True):
         base = st.plant().replace() if st is not None else paper_plant()
         plant = compare.exact_model(base) if kind == "exact" else base.replace(quantum=0.0)
-        ctrls = compare.configurations(ideal_sensor=(args.sensor == "ideal"))
-        result = run_analysis(args.out, sets, plant, ctrls, progress=not args.no_progress)
+        fields = {"ideal_sensor": args.sensor == "ideal"}
+        if fm is not None:
+            fields["function_map"] = fm
+        ctrls = compare.configurations(**fields)
+        result = run_analysis(args.out, sets, plant, ctrls, progress=not args.no_progress,
+                              coordinates=coords, axes=axes)
     print(f"wrote {len(result['files'])} files to {args.out} in {result['wall_time_s']:.1f} s")
     return 0
