@@ -41,7 +41,7 @@ from fsmc.tuning.pareto import ParetoFront, tune_pareto
 from fsmc.tuning.result import TuneResult, load_gains, load_result, save_gains
 from fsmc.identification.identify import Identification, identify
 
-__version__ = "0.2.0"
+from fsmc._version import __version__  # noqa: E402
 
 # Short names of the modules with heavier imports (matplotlib, ipywidgets), loaded on first
 # use: `from fsmc import study` is `fsmc.studies.study`, and so on.

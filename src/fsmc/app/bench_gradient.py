@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fsmc.app.bench import best_time, note, problem, worker_call
+from fsmc.app.bench_common import best_time, note, problem, worker_call
 
 # --- Gradient cost ---------------------------------------------------------------------
 

@@ -301,7 +301,9 @@ def _run_tune_study(study: Study, out: OutputDir, progress: bool, tune_plots) ->
     before, after = (simulate(kw["plant"], g, kw["scenario"], controller=kw["controller"], key=key,
                               environment=kw["environment"])
                      for g in (study.gains0(), res.gains))
+    machine = study.machine()
     files.append(out.save_figure("holdout.png", tune_plots.holdout_trajectories(
-        before, after, "held-out disturbance, nominal plant")))
+        before, after, "held-out disturbance, nominal plant",
+        coordinates=[c.label for c in machine.coordinates], axes_names=machine.axis_names)))
     result["files"] = files
     return result

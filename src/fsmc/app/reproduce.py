@@ -74,9 +74,9 @@ def check_size(horizon: float) -> None:
 
     need = BYTES_PER_SAMPLE * float(horizon) / 1e-4
     if need > fstudy.LIMITS["memory_bytes"]:
-        raise ValueError(f"horizon {horizon!r} s would take about {fstudy._human_bytes(need)} of "
+        raise ValueError(f"horizon {horizon!r} s would take about {fstudy.human_bytes(need)} of "
                          f"memory for the eight trajectories (the limit is "
-                         f"{fstudy._human_bytes(fstudy.LIMITS['memory_bytes'])}, fsmc.study.LIMITS)")
+                         f"{fstudy.human_bytes(fstudy.LIMITS['memory_bytes'])}, fsmc.study.LIMITS)")
 
 
 def output_names() -> list[str]:

@@ -83,7 +83,7 @@ def check_sweep_size(grid: dict, samples: int, keys: int) -> None:
         + min(configs, 4096.0) * keys * (4096.0 + 16.0 * n) + 1024.0 * n
     seconds = configs * keys * n / fstudy.THROUGHPUT
     for amount, limit, fmt, what in (
-            (memory, fstudy.LIMITS["memory_bytes"], fstudy._human_bytes, "of memory"),
+            (memory, fstudy.LIMITS["memory_bytes"], fstudy.human_bytes, "of memory"),
             (seconds, fstudy.LIMITS["seconds"], fstudy._human_seconds,
              f"at {fstudy.THROUGHPUT:.0e} simulated samples per second")):
         if amount > limit:
@@ -170,7 +170,7 @@ def _run(grid, out, plant, gains0, scenario, controller, environment, keys, seed
 
 def add_parser(subparsers) -> None:
     """Register ``fsmc sweep [STUDY]``."""
-    from fsmc.app.cli import positive_float, positive_int
+    from fsmc.app.args import positive_float, positive_int
 
     p = subparsers.add_parser(
         "sweep", help="sweep gains over a grid (any study's system): heatmaps and raw numbers",
@@ -198,7 +198,7 @@ def add_parser(subparsers) -> None:
 
 
 def _run_cli(args) -> int:
-    from fsmc.app.cli import use_all_cpu_cores
+    from fsmc.devices import use_all_cpu_cores
 
     use_all_cpu_cores()  # before anything starts JAX's backends
     try:

@@ -17,12 +17,15 @@ from fsmc.model.gains import Gains
 from fsmc.model.plant import Plant
 
 MAP = ((0.5, 0.5), (1.0, -1.0))  # common position, skew
+# Coulomb friction smoothed over 1 mm/s: a light axis with the paper's 1e-5 m/s would make the
+# friction at rest stiffer than RK4 at 0.1 ms integrates (dt coulomb / (v_s mass) > 2.8)
+V_S = 1e-3  # m/s
 SOURCE = "representative H-gantry: two ironless linear motors, 16 kg beam, 10 kg carriage"
 
 
 def machine() -> Machine:
     plant = Plant.create(mass=[12.0, 14.0], mass_nominal=13.0, force_limit=600.0,
-                         viscous=30.0, coulomb=[3.0, 3.5], quantum=1e-7)
+                         viscous=30.0, coulomb=[3.0, 3.5], quantum=1e-7, v_s=V_S)
     fm = FunctionMap.linear(MAP)
     return Machine(
         name="gantry", plant=plant, function_map=fm, gains=Gains.create(2),

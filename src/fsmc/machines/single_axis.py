@@ -13,12 +13,15 @@ from fsmc.model.function_map import FunctionMap
 from fsmc.model.gains import Gains
 from fsmc.model.plant import Plant
 
+# Coulomb friction smoothed over 1 mm/s: a light axis with the paper's 1e-5 m/s would make the
+# friction at rest stiffer than RK4 at 0.1 ms integrates (dt coulomb / (v_s mass) > 2.8)
+V_S = 1e-3  # m/s
 SOURCE = "representative direct-drive linear stage (ironless motor, 1 nm encoder)"
 
 
 def machine() -> Machine:
     plant = Plant.create(mass=[2.0], force_limit=150.0, viscous=20.0, coulomb=1.5,
-                         quantum=1e-9)
+                         quantum=1e-9, v_s=V_S)
     fm = FunctionMap.identity(1)
     return Machine(
         name="single_axis", plant=plant, function_map=fm, gains=Gains.create(1),

@@ -26,6 +26,9 @@ BASE_RADIUS, PLATFORM_RADIUS, HOME_HEIGHT = 0.25, 0.15, 0.30  # m
 BASE_ANGLES = (-15.0, 15.0, 105.0, 135.0, 225.0, 255.0)  # deg
 PLATFORM_ANGLES = (-45.0, 45.0, 75.0, 165.0, 195.0, 285.0)  # deg
 PLATFORM_MASS = 20.0  # kg
+# Coulomb friction smoothed over 1 mm/s: a light axis with the paper's 1e-5 m/s would make the
+# friction at rest stiffer than RK4 at 0.1 ms integrates (dt coulomb / (v_s mass) > 2.8)
+V_S = 1e-3  # m/s
 SOURCE = ("6-6 Stewart platform of the module's geometry; representative electric linear "
           "actuators; role map = inverse of the leg Jacobian at the home pose")
 
@@ -68,7 +71,8 @@ def leg_jacobian() -> np.ndarray:
 
 def machine() -> Machine:
     plant = Plant.create(mass=[1.5] * 6, force_limit=500.0, viscous=50.0, coulomb=5.0,
-                         gravity_load=PLATFORM_MASS * 9.81 / 6, quantum=1e-6)
+                         gravity_load=PLATFORM_MASS * 9.81 / 6, quantum=1e-6,
+                         v_s=V_S)
     fm = FunctionMap.linear(np.linalg.inv(leg_jacobian()))
     names = (("x", "m"), ("y", "m"), ("z", "m"), ("roll", "rad"), ("pitch", "rad"), ("yaw", "rad"))
     return Machine(

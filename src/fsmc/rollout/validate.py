@@ -23,6 +23,7 @@ from fsmc.model.plant import Plant
 from fsmc.model.scenario import Scenario
 
 MAX_KEY_BATCH = 10**7  # keys per call beyond which a batch is refused (memory)
+RK4_REAL_LIMIT = 2.785  # classical RK4 is stable for h * lambda in (-2.785, 0] on the real axis
 
 
 def _fmt(x: np.ndarray) -> str:
@@ -204,6 +205,34 @@ def check_keys(keys) -> int:
     return shape[0]
 
 
+def friction_stiffness(plant: Plant, scenario: Scenario):
+    """Per axis, ``h (viscous + coulomb / v_s) / mass`` with ``h = dt / n_sub``: the friction's
+    slope at rest over the substep, which RK4 integrates stably only below `RK4_REAL_LIMIT`
+    (None when a value is traced)."""
+    vals = (plant.viscous, plant.coulomb, plant.v_s, plant.mass, scenario.dt)
+    if any(isinstance(v, jax.core.Tracer) for v in vals):
+        return None
+    vis, cou, v_s, mass, dt = (np.asarray(v, dtype=float) for v in vals)
+    return dt / scenario.n_sub * (vis + cou / v_s) / mass
+
+
+def warn_stiff_friction(plant: Plant, scenario: Scenario, stacklevel: int = 3) -> None:
+    """A `RuntimeWarning` where an axis's friction at rest is stiffer than RK4 at the scenario's
+    substep integrates stably (the run then chatters at rest instead of sticking)."""
+    import warnings
+
+    x = friction_stiffness(plant, scenario)
+    if x is None or not np.all(np.isfinite(x)) or np.max(x) <= RK4_REAL_LIMIT:
+        return
+    i = int(np.argmax(x))
+    need = int(math.ceil(float(x[i]) * scenario.n_sub / RK4_REAL_LIMIT))
+    warnings.warn(
+        f"axis {i + 1}: friction at rest is too stiff for RK4 at dt/n_sub = "
+        f"{float(scenario.dt) / scenario.n_sub:.3g} s (dt (viscous + coulomb/v_s)/mass = "
+        f"{float(x[i]):.3g} > {RK4_REAL_LIMIT}); use Scenario n_sub >= {need} or a larger "
+        "Plant.v_s", RuntimeWarning, stacklevel=stacklevel)
+
+
 def check_inputs(plant, gains, scenario, controller, environment=None, key=None, *,
                  gains_batch_ndim: int = 0) -> None:
     """All checks of `fsmc.simulate`'s arguments (single sample; `fsmc.sweep` passes a gains
@@ -216,5 +245,6 @@ def check_inputs(plant, gains, scenario, controller, environment=None, key=None,
     check_environment(environment, n)
     controller.function_map.check_size(n)
     check_key(key)
+    warn_stiff_friction(plant, scenario, stacklevel=4)
     if not controller.function_map.is_linear and not isinstance(scenario.q0, jax.core.Tracer):
         controller.function_map.check_rank_at(scenario.q0)

@@ -298,7 +298,7 @@ def _samples(name: str, scenario: dict) -> float:
 
 # ---------------------------------------------------------------- size estimates
 
-def _human_bytes(b: float) -> str:
+def human_bytes(b: float) -> str:
     return f"{b / 2**30:.3g} GiB" if b >= 2**30 else f"{b / 2**20:.3g} MiB"
 
 
@@ -358,7 +358,7 @@ def _lead_key(values: dict, keys: tuple, samples: float) -> tuple[str, object]:
 def _check_size(name: str, values: dict, samples: float) -> None:
     est = estimate(values, samples)
     for total, terms, limit, fmt, what in (
-            (est["memory_bytes"], est["memory"], LIMITS["memory_bytes"], _human_bytes, "of memory"),
+            (est["memory_bytes"], est["memory"], LIMITS["memory_bytes"], human_bytes, "of memory"),
             (est["seconds"], est["time"], LIMITS["seconds"], _human_seconds,
              f"at {THROUGHPUT:.0e} simulated samples per second")):
         if total > limit:

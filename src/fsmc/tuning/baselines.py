@@ -18,12 +18,13 @@ Example:
 
 from __future__ import annotations
 
+from typing import Callable, NamedTuple
+
 import numpy as np
 
 from fsmc.tuning import search
 from fsmc.tuning.result import TuneResult
 
-METHODS = ("random", "cmaes", "tpe")
 POPSIZE = 8
 SIGMA0 = 0.3
 
@@ -42,12 +43,10 @@ def check_methods(methods) -> tuple[str, ...]:
         methods = [m.strip() for m in methods.split(",") if m.strip()]
     methods = tuple(methods)
     for m in methods:
-        if m not in METHODS:
+        if m not in BASELINES:
             raise ValueError(f"unknown baseline {m!r}; choose from {METHODS}")
-        if m == "cmaes":
-            _require("cmaes")
-        if m == "tpe":
-            _require("optuna")
+        if BASELINES[m].package:
+            _require(BASELINES[m].package)
     if len(set(methods)) != len(methods):
         raise ValueError(f"baselines has duplicates: {methods}")
     return methods
@@ -62,21 +61,21 @@ def baseline(method: str, plant, gains0, scenario, *, simulations: int = search.
              progress: bool = False, seed: int = 0, constraints=None) -> TuneResult:
     """Run baseline ``method`` (module docstring) within ``simulations``; a `TuneResult`."""
     (method,) = check_methods([method])
-    if method == "random":
+    if BASELINES[method].run is None:  # random search has its own driver
         return search.random_search(plant, gains0, scenario, controller=controller, params=params,
                                     objective=objective, weights=weights, risk=risk,
                                     ensemble=ensemble, plant_spread=plant_spread,
                                     simulations=simulations, key=key, holdout=holdout,
                                     holdout_plant=holdout_plant, environment=environment,
                                     constraints=constraints)
-    search._count("simulations", simulations, 1)
+    search.check_count("simulations", simulations, 1)
     P, key, hold = search.setup(plant, gains0, scenario, controller, environment, params,
                                 objective, weights, risk, ensemble, plant_spread, key, holdout,
                                 holdout_plant, constraints=constraints)
-    keys, trace = search._Keys(key), search._Trace(P, None)
-    u = (_cmaes if method == "cmaes" else _tpe)(P, keys, simulations, trace, seed)
-    warn = search._finish_warnings(trace, f"the {method} baseline")
-    return search._result(P, u, np.full(P.d, 0.5), (method,), trace, hold, holdout_plant,
+    keys, trace = search.KeyStream(key), search.Trace(P, None)
+    u = BASELINES[method].run(P, keys, simulations, trace, seed)
+    warn = search.finish_warnings(trace, f"the {method} baseline")
+    return search.make_result(P, u, np.full(P.d, 0.5), (method,), trace, hold, holdout_plant,
                           [dict(stage=method, simulations=P.simulations)], warn)
 
 
@@ -120,3 +119,16 @@ def _tpe(P, keys, budget, trace, seed):
             best_u, best_l = u, L
         trace.add([L], best_u)
     return best_u
+
+
+class Baseline(NamedTuple):
+    """A baseline: its search ``run(P, keys, budget, trace, seed) -> u`` (None: random search,
+    `fsmc.tuning.search.random_search`) and the package it needs (None: none)."""
+
+    run: Callable | None
+    package: str | None
+
+
+BASELINES = {"random": Baseline(None, None), "cmaes": Baseline(_cmaes, "cmaes"),
+             "tpe": Baseline(_tpe, "optuna")}
+METHODS = tuple(BASELINES)

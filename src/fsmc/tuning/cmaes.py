@@ -26,6 +26,12 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def population_size(d: int) -> int:
+    """CMA-ES's default population ``4 + 3 ln d``, rounded up to a multiple of 4 (whole batches
+    of four on every device count this package shards over)."""
+    return int(4 * math.ceil((4 + 3 * math.log(max(d, 1))) / 4))
+
+
 class CMAState(NamedTuple):
     mean: jax.Array  # (d,)
     sigma: jax.Array  # ()

@@ -85,8 +85,8 @@ def tune_pareto(plant, gains0, scenario, *, simulations: int = 16000, weightings
                 progress: bool = True) -> ParetoFront:
     """Tune ``weightings`` trade-offs of ``error`` against ``effort`` within ``simulations``
     in total (module docstring)."""
-    search._count("simulations", simulations, 1)
-    search._count("weightings", weightings, 2)
+    search.check_count("simulations", simulations, 1)
+    search.check_count("weightings", weightings, 2)
     if effort not in EFFORTS:
         raise ValueError(f"effort must be one of {EFFORTS}, got {effort!r}")
     if error not in ("rms_error", "max_error", "force_error"):
@@ -100,12 +100,12 @@ def tune_pareto(plant, gains0, scenario, *, simulations: int = 16000, weightings
     P.objective = _pair_objective(error, effort)
     W, d, E = weightings, P.d, P.ensemble
     weights = np.geomspace(lo, hi, W)
-    lam = int(4 * math.ceil((4 + 3 * math.log(max(d, 1))) / 4))
+    lam = cj.population_size(d)
     if (W * lam + 1) * E > simulations:
         raise ValueError(f"simulations={simulations} is too small for one generation of "
                          f"{W} weightings x {lam} gain sets x {E} members; give at least "
                          f"{(W * lam + 1) * E}")
-    keys = search._Keys(key)
+    keys = search.KeyStream(key)
 
     def values(U, ks):
         Up, B = P._pad(U)

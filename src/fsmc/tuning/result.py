@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from fsmc.model.gains import DEFAULTS, Gains, paper_gains
+from fsmc.model.gains import DEFAULTS, Gains
 
 PAPER_COORDINATES = 3  # n of a gains mapping whose values are all numbers (the paper's machine)
 

@@ -52,6 +52,7 @@ from fsmc.model.plant import Plant
 from fsmc.model.scenario import Scenario
 from fsmc.rollout.validate import check_inputs, check_plant
 from fsmc.tuning import gradients as gr
+from fsmc.tuning.cmaes import population_size
 from fsmc.tuning.checkpoint import Checkpointer, fingerprint
 from fsmc.tuning.objectives import make_objective, parse_risk
 from fsmc.tuning.problem import (Problem, Recorder, holdout_keys, member_keys,  # noqa: F401
@@ -67,13 +68,13 @@ DEFAULTS = dict(params=("C", "D", "g", "g_v"), objective="rms_error", risk="mean
                 plant_spread=0.1, simulations=4000, estimator="blended", holdout=16,
                 checkpoint_every=20)
 
-from fsmc.tuning.stages import (SELECT_SHARE, SIGMA0, _Keys, _Trace,  # noqa: F401
-                                _search, global_members)
+from fsmc.tuning.stages import (SELECT_SHARE, SIGMA0, KeyStream, Trace,  # noqa: F401
+                                staged_search, global_members)
 
 
 # ---------------------------------------------------------------- input checks
 
-def _count(name, v, lo):
+def check_count(name, v, lo):
     if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
         raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
     return int(v)
@@ -82,7 +83,7 @@ def _count(name, v, lo):
 def _holdout(holdout, key):
     """Held-out keys from an int (the run's own) or the user's key array."""
     if isinstance(holdout, (int, np.integer)) and not isinstance(holdout, bool):
-        return holdout_keys(key, _count("holdout", holdout, 1))
+        return holdout_keys(key, check_count("holdout", holdout, 1))
     try:
         keys = jnp.asarray(holdout)
     except TypeError:
@@ -108,7 +109,7 @@ def setup(plant, gains0, scenario, controller, environment, params, objective, w
     check_inputs(plant, gains0, scenario, controller, environment, key)
     key = _check_key(key)
     space = Space.of(gains0, params)
-    _count("ensemble", ensemble, 1)
+    check_count("ensemble", ensemble, 1)
     if isinstance(plant_spread, bool) or not isinstance(plant_spread, (int, float)) or not (
             0.0 <= plant_spread < 1.0):
         raise ValueError(f"plant_spread must be a number in [0, 1), got {plant_spread!r}")
@@ -126,7 +127,7 @@ def setup(plant, gains0, scenario, controller, environment, params, objective, w
 def min_simulations(n_params: int, ensemble: int) -> int:
     """The smallest budget `tune` accepts: one generation of the global stage, plus the
     selection's share."""
-    lam = int(4 * math.ceil((4 + 3 * math.log(max(n_params, 1))) / 4))
+    lam = population_size(n_params)
     e_g = global_members(ensemble, 0, 0, 1)
     return math.ceil(lam * e_g / (1 - SELECT_SHARE)) + 1
 
@@ -134,16 +135,16 @@ def min_simulations(n_params: int, ensemble: int) -> int:
 def _fingerprint(P: Problem, key, **settings) -> str:
     """The run's identity for its checkpoint: its inputs, settings and the fsmc version (a
     checkpoint replays the evaluations the tuner asked for, so another version's is refused)."""
-    import fsmc
+    from fsmc._version import __version__
 
     return fingerprint(
-        version=fsmc.__version__, plant=P.plant, gains0=P.space.gains0, scenario=P.scenario,
+        version=__version__, plant=P.plant, gains0=P.space.gains0, scenario=P.scenario,
         controller=repr(P.controller), environment=P.environment, params=P.space.params,
         objective=P.objective.name, risk=P.risk, plant_spread=P.plant_spread,
         key=jax.random.key_data(key), **settings)
 
 
-def _result(P, x_best, gains0_point, selected, trace, hold, holdout_plant, stages, warn_list):
+def make_result(P, x_best, gains0_point, selected, trace, hold, holdout_plant, stages, warn_list):
     space = P.space
     before, after = P.report(np.stack([gains0_point, x_best]), hold, holdout_plant)
     pts = np.asarray(trace.points) if trace.points else np.zeros((0, space.d))
@@ -159,7 +160,7 @@ def _result(P, x_best, gains0_point, selected, trace, hold, holdout_plant, stage
         warnings=tuple(warn_list))
 
 
-def _finish_warnings(trace, what) -> list[str]:
+def finish_warnings(trace, what) -> list[str]:
     out = []
     if trace.all_diverged:
         out.append(f"every gain set {what} evaluated diverged (or scored inf): the result is the "
@@ -204,10 +205,10 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
         ...                 fsmc.paper_scenario(horizon=0.5), simulations=2000)
         >>> res.holdout_after["rms_error"], res.simulations
     """
-    _count("simulations", simulations, 1)
+    check_count("simulations", simulations, 1)
     if steps is not None:
-        _count("steps", steps, 0)
-    _count("checkpoint_every", checkpoint_every, 1)
+        check_count("steps", steps, 0)
+    check_count("checkpoint_every", checkpoint_every, 1)
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     P, key, hold = setup(plant, gains0, scenario, controller, environment, params, objective,
@@ -236,19 +237,19 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
     from tqdm.auto import tqdm
 
     bar = tqdm(total=simulations, desc="tune", unit="sim", disable=not progress)
-    trace = _Trace(P, bar)
+    trace = Trace(P, bar)
     seed = int(np.asarray(jax.random.key_data(jax.random.fold_in(key, 11))).ravel()[-1])
     try:
-        x_best, chosen, stages = _search(P, _Keys(key), simulations, estimator, steps, seed, trace)
+        x_best, chosen, stages = staged_search(P, KeyStream(key), simulations, estimator, steps, seed, trace)
     finally:
         bar.close()
     if ckpt is not None:
         ckpt.save(P.recorder.log, P.simulations)
     x0 = np.full(P.d, 0.5)
-    warn = _finish_warnings(trace, "the tuner")
+    warn = finish_warnings(trace, "the tuner")
     if trace.all_diverged:
         x_best, chosen = x0, "start (all diverged)"
-    return _result(P, x_best, x0, (chosen,), trace, hold, holdout_plant, stages, warn)
+    return make_result(P, x_best, x0, (chosen,), trace, hold, holdout_plant, stages, warn)
 
 
 def random_search(plant: Plant, gains0: Gains, scenario: Scenario, *,
@@ -265,7 +266,7 @@ def random_search(plant: Plant, gains0: Gains, scenario: Scenario, *,
     (the space `tune` searches), each scored on one training ensemble (the same keys for all:
     common random numbers); the best is evaluated on the same held-out keys as `tune` with
     ``key``."""
-    _count("simulations", simulations, 1)
+    check_count("simulations", simulations, 1)
     P, key, hold = setup(plant, gains0, scenario, controller, environment, params, objective,
                          weights, risk, ensemble, plant_spread, key, holdout, holdout_plant,
                          constraints=constraints)
@@ -273,7 +274,7 @@ def random_search(plant: Plant, gains0: Gains, scenario: Scenario, *,
     seed = int(np.asarray(jax.random.key_data(jax.random.fold_in(key, 7))).ravel()[-1])
     pts = np.random.default_rng(seed).uniform(size=(n, P.d))
     keys = member_keys(training_stream(key), -1, ensemble)
-    trace = _Trace(P, None)
+    trace = Trace(P, None)
     best_u, best_l = np.full(P.d, 0.5), np.inf
     for i in range(0, n, 64):
         L = P.loss(pts[i:i + 64], keys)
@@ -281,8 +282,8 @@ def random_search(plant: Plant, gains0: Gains, scenario: Scenario, *,
         if L[j] < best_l:
             best_u, best_l = pts[i + j], float(L[j])
         trace.add(L, best_u)
-    warn = _finish_warnings(trace, "the random search")
-    return _result(P, best_u, np.full(P.d, 0.5), ("random",), trace, hold, holdout_plant,
+    warn = finish_warnings(trace, "the random search")
+    return make_result(P, best_u, np.full(P.d, 0.5), ("random",), trace, hold, holdout_plant,
                    [dict(stage="random", simulations=P.simulations, points=n)], warn)
 
 

@@ -31,7 +31,7 @@ EXPLORE_SHARE = 1 / 3
 
 
 
-class _Keys:
+class KeyStream:
     """Consecutive fresh ensembles of the run's training stream."""
 
     def __init__(self, key):
@@ -95,7 +95,7 @@ class _CMA:
         return self.expand(np.clip(np.mean(self.means[-k:], axis=0), 0.0, 1.0)[None])[0]
 
 
-class _Trace:
+class Trace:
     """Best training loss and the incumbent point against simulations spent."""
 
     def __init__(self, P, bar):
@@ -117,8 +117,8 @@ class _Trace:
             self.bar.refresh()
 
 
-def _search(P: Problem, keys: _Keys, simulations: int, estimator: str, steps: int | None,
-            seed: int, trace: _Trace) -> tuple[np.ndarray, str, list]:
+def staged_search(P: Problem, keys: KeyStream, simulations: int, estimator: str, steps: int | None,
+            seed: int, trace: Trace) -> tuple[np.ndarray, str, list]:
     """The staged search (module docstring); returns (point, chosen candidate, stages)."""
     rng = np.random.default_rng(seed)
     space = P.space
@@ -128,7 +128,7 @@ def _search(P: Problem, keys: _Keys, simulations: int, estimator: str, steps: in
     global_share = 0.3 if dg <= 8 else 0.15
     probe_points = 4 if space.d > 8 else 2
     E = P.ensemble
-    lam = int(4 * math.ceil((4 + 3 * math.log(max(dg, 1))) / 4))
+    lam = cj.population_size(dg)
     stop = simulations - int(SELECT_SHARE * simulations)
 
     def members():  # this generation's ensemble (`global_members`)
@@ -235,7 +235,7 @@ def _search(P: Problem, keys: _Keys, simulations: int, estimator: str, steps: in
         if not handed_back:
             break
         # hand back to a local CMA-ES at the best iterate (every coordinate now)
-        full_lam = int(4 * math.ceil((4 + 3 * math.log(space.d)) / 4))
+        full_lam = cj.population_size(space.d)
         runs.append(_CMA(space.d, full_lam, np.clip(best_u, 0, 1),
                          float(np.clip(2 * scale * lr0, 0.01, SIGMA0)), ckey(100 + len(runs)),
                          lambda x: np.asarray(x)))

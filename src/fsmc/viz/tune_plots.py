@@ -35,7 +35,11 @@ from matplotlib.lines import Line2D
 
 from fsmc.viz.plots import FUNCTIONS, LEGS, NM, stride_for
 
-COORD_STYLES = ("-", "--", ":")  # function coordinate / leg 1, 2, 3
+COORD_STYLES = ("-", "--", ":", "-.")  # function coordinate / axis 1, 2, 3, ... (cycled)
+
+
+def _style(j: int) -> str:
+    return COORD_STYLES[j % len(COORD_STYLES)]
 
 
 # ---------------------------------------------------------------- sweeps
@@ -137,7 +141,7 @@ def sweep_curves(x, curves: Mapping[str, np.ndarray], xname: str, yname: str,
             a = a[:, None]
         if a.shape[0] != x.size:
             raise ValueError(f"sweep_curves {label!r} has {a.shape[0]} rows for {x.size} x values")
-        style = COORD_STYLES[i % len(COORD_STYLES)]
+        style = _style(i)
         ax.plot(x, a.mean(axis=1), color=f"C{i}", ls=style, marker="o", ms=3, label=label)
         if a.shape[1] > 1:
             ax.fill_between(x, a.min(axis=1), a.max(axis=1), color=f"C{i}", alpha=0.15, lw=0)
@@ -198,18 +202,19 @@ def gains_history(result, title: str = "", *, gains0=None) -> Figure:
     fig = Figure(figsize=(7.5, 2.1 * len(fields) + 0.6), layout="constrained")
     axes = fig.subplots(len(fields), 1, sharex=True, squeeze=False)[:, 0]
     for ax, f in zip(axes, fields):
-        a = np.asarray(hist[f], dtype=float)  # (points, 3)
+        a = np.asarray(hist[f], dtype=float)  # (points, n)
         for j in range(a.shape[1]):
-            ax.plot(n[:len(a)], a[:, j], color=f"C{j}", ls=COORD_STYLES[j % 3], lw=1.2)
+            ax.plot(n[:len(a)], a[:, j], color=f"C{j}", ls=_style(j), lw=1.2)
             ax.plot([n[-1]], [float(np.asarray(getattr(result.gains, f))[j])], "o", color=f"C{j}")
         if gains0 is not None:
             for j, v in enumerate(np.asarray(getattr(gains0, f), dtype=float)):
-                ax.axhline(v, color="0.5", ls=COORD_STYLES[j % 3], lw=0.8)
+                ax.axhline(v, color="0.5", ls=_style(j), lw=0.8)
         ax.set_yscale("log")
         ax.set_ylabel(f)
         ax.grid(alpha=0.3, which="both")
-    handles = [Line2D([], [], color=f"C{j}", ls=COORD_STYLES[j], label=f"coordinate {j + 1}")
-               for j in range(3)]
+    n_coord = np.asarray(result.gains.C).shape[-1]
+    handles = [Line2D([], [], color=f"C{j}", ls=_style(j), label=f"coordinate {j + 1}")
+               for j in range(n_coord)]
     handles += [Line2D([], [], color="0.5", lw=0.8, label="start gains"),
                 Line2D([], [], color="0.2", marker="o", ls="", label="result")]
     fig.legend(handles=handles, loc="outside lower center", ncol=5, fontsize="small")
@@ -280,47 +285,55 @@ def pareto(front: Mapping, title: str = "") -> Figure:
 # ---------------------------------------------------------------- trajectories
 
 def tracking(trajs: Mapping[str, object], title: str = "", *, stride: int | None = None,
-             linthresh_nm: float | None = None) -> Figure:
+             linthresh_nm: float | None = None, coordinates=None, axes_names=None) -> Figure:
     """Several runs (label -> `Trajectory`) on shared axes: the function-space tracking error
-    ``phi - phi_ref`` [nm] of each coordinate (eq. 26) and the leg forces F [N] (line style
-    per leg). The RMS error of each run is in its legend entry. ``linthresh_nm`` switches the
-    error axes to symmetric-log, linear within that band."""
+    ``phi - phi_ref`` [nm] of each of the n coordinates and the axis forces F [N] (line style
+    per axis). The RMS error of each run is in its legend entry. ``linthresh_nm`` switches the
+    error axes to symmetric-log, linear within that band. ``coordinates`` and ``axes_names``
+    name them (default: eq. 26's and the paper's legs for n = 3, ``phi1..n`` and
+    ``axis 1..n`` otherwise)."""
     if not trajs:
         raise ValueError("tracking needs at least one trajectory, got none")
-    fig = Figure(figsize=(11.0, 8.0), layout="constrained")
-    axes = fig.subplots(4, 1, sharex=True)
-    fig.suptitle(title or "Function-space tracking error and leg forces")
+    n = np.asarray(next(iter(trajs.values())).phi).shape[-1]
+    paper = n == len(FUNCTIONS)
+    coordinates = tuple(coordinates or (FUNCTIONS if paper else [f"phi{i + 1}" for i in range(n)]))
+    axes_names = tuple(axes_names or (LEGS if paper else [f"axis {i + 1}" for i in range(n)]))
+    fig = Figure(figsize=(11.0, 2.0 * (n + 1) + 0.5), layout="constrained")
+    axes = fig.subplots(n + 1, 1, sharex=True)
+    fig.suptitle(title or "Function-space tracking error and axis forces")
     for c, (label, traj) in enumerate(trajs.items()):
         t = np.asarray(traj.t)
         s = stride_for(t.shape[0]) if stride is None else int(stride)
         err = np.asarray(traj.phi) - np.asarray(traj.phi_ref)
         rms = NM * np.sqrt(np.mean(err**2))
         force = np.asarray(traj.force)
-        for i in range(3):
+        for i in range(n):
             axes[i].plot(t[::s], NM * err[::s, i], color=f"C{c}", lw=0.8,
                          label=f"{label}: RMS {rms:.3g} nm" if i == 0 else None)
-        for j in range(3):
-            axes[3].plot(t[::s], force[::s, j], color=f"C{c}", lw=0.6, ls=COORD_STYLES[j],
+        for j in range(n):
+            axes[n].plot(t[::s], force[::s, j], color=f"C{c}", lw=0.6, ls=_style(j),
                          alpha=0.8)
-    for i, name in enumerate(FUNCTIONS):
+    for i, name in enumerate(coordinates):
         axes[i].set_ylabel(f"{name}\nphi - phi_ref [nm]")
         if linthresh_nm is not None:
             axes[i].set_yscale("symlog", linthresh=linthresh_nm)
-    axes[3].set_ylabel("leg forces F [N]")
-    axes[3].set_xlabel("t [s]")
+    axes[n].set_ylabel("axis forces F [N]")
+    axes[n].set_xlabel("t [s]")
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.axhline(0.0, color="0.5", lw=0.5)
     axes[0].legend(fontsize="small", loc="upper right")
-    axes[3].legend(handles=[Line2D([], [], color="0.3", lw=0.8, ls=COORD_STYLES[j], label=LEGS[j])
-                            for j in range(3)], fontsize="x-small", loc="upper right", ncol=3)
+    axes[n].legend(handles=[Line2D([], [], color="0.3", lw=0.8, ls=_style(j), label=axes_names[j])
+                            for j in range(n)], fontsize="x-small", loc="upper right",
+                   ncol=min(n, 6))
     return fig
 
 
 def holdout_trajectories(traj_before, traj_after, title: str = "", *,
                          labels: tuple[str, str] = ("before (gains0)", "after (tuned)"),
-                         stride: int | None = None) -> Figure:
+                         stride: int | None = None, coordinates=None, axes_names=None) -> Figure:
     """`tracking` of the starting and the tuned gains on one held-out disturbance."""
     return tracking({labels[0]: traj_before, labels[1]: traj_after},
-                    title or "Held-out disturbance: before and after tuning", stride=stride)
+                    title or "Held-out disturbance: before and after tuning", stride=stride,
+                    coordinates=coordinates, axes_names=axes_names)
 
