@@ -104,3 +104,27 @@ def test_commands_run_on_a_six_axis_study_of_its_own(tmp_path, capsys):
     assert len(result["gains"]["tuned"]["C"]) == 6
     assert cli.main(["machines"]) == 0
     assert "stewart (n = 6)" in capsys.readouterr().out
+
+
+def test_analyze_and_identify_run_on_the_six_axis_study(tmp_path):
+    from fsmc.identification.records import write_record
+
+    path = _short_six_axis(tmp_path)
+    assert cli.main(["analyze", str(path), "--out", str(tmp_path / "analysis"), "--plant", "exact",
+                     "--no-progress"]) == 0
+    report = json.loads((tmp_path / "analysis" / "analysis.json").read_text())
+    assert "c6" in json.dumps(report)
+    # a record of the study's machine (0.3 s, closed loop, multisine excitation) identifies it
+    st = study.load(SIX_AXIS)
+    ref = fsmc.references.multisine(0.3, 1e-4, 1e-4, [2.0, 5.0, 11.0, 23.0], n=6)
+    sc = fsmc.Scenario.from_reference(ref, 1e-4)
+    tr = fsmc.simulate(st.plant(), st.gains0(), sc, controller=st.controller(), key=jax.random.key(3))
+    rec = write_record(tmp_path / "six.csv", {"q_meas": tr.q_meas, "force": tr.force,
+                                             "q_ref": tr.q_ref}, float(sc.dt))
+    assert cli.main(["identify", str(rec), "--start", str(SIX_AXIS), "--out",
+                     str(tmp_path / "identify"), "--no-progress"]) == 0
+    text = (tmp_path / "identify" / "plant.toml").read_text()
+    import tomllib
+
+    fitted = tomllib.loads(text)["plant"]
+    np.testing.assert_allclose(fitted["mass"], np.asarray(st.plant().mass), rtol=0.02)

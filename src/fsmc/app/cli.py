@@ -153,6 +153,9 @@ def _add_identify(subparsers) -> None:
                         "not the paper plant)")
     p.add_argument("--out", default="results/identify", metavar="DIR",
                    help="output folder (default: %(default)s)")
+    p.add_argument("--start", default=None, metavar="STUDY",
+                   help="a study whose plant (and axis names) start the fit (default: the "
+                        "paper's leg on each axis of the record)")
     p.add_argument("--params", default="mass,viscous,coulomb,gravity_load", metavar="LIST",
                    help="comma-separated plant fields to fit (default: %(default)s)")
     p.add_argument("--holdout", type=float, default=0.25, metavar="FRACTION",
@@ -169,7 +172,14 @@ def _run_identify(args) -> int:
     data = args.data or examples.example_path()
     params = tuple(x.strip() for x in args.params.split(",") if x.strip())
     try:
-        r = identify_job.run_identification(data, args.out, params=params, holdout=args.holdout,
+        plant0 = names = None
+        if args.start is not None:
+            from fsmc.studies import study as fstudy
+
+            st = fstudy.load(args.start)
+            plant0, names = st.plant(), st.machine().axis_names
+        r = identify_job.run_identification(data, args.out, plant0=plant0, names=names,
+                                            params=params, holdout=args.holdout,
                                             segment=args.segment, progress=not args.no_progress)
     except ValueError as err:
         args.parser.error(str(err))
