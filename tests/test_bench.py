@@ -50,6 +50,30 @@ def test_numpy_peer_matches_fsmc_float64(n_sub):
     assert np.max(np.abs(ref2["rms_force"] / ref["rms_force"] - 1)) > 1e-6
 
 
+@pytest.mark.parametrize("n_axes", [1, 5])
+def test_numpy_peer_matches_fsmc_for_other_machines_float64(n_axes):
+    """A dense map of n axes, unequal axes and a disturbance on every axis."""
+    from fsmc.app.bench_axes import machine_of
+
+    plant, fm, _ = machine_of(n_axes, 10)
+    rng = np.random.default_rng(n_axes)
+    n = 300
+    t = np.arange(n) * 1e-4
+    amp = rng.uniform(0.5e-6, 2e-6, n_axes)
+    q = np.sin(7.0 * t)[:, None] * amp
+    qd, qdd = (7.0 * np.cos(7.0 * t))[:, None] * amp, (-49.0 * np.sin(7.0 * t))[:, None] * amp
+    f_dis = rng.normal(0.0, 2.0, (n, n_axes))
+    sc = fsmc.Scenario.from_arrays(1e-4, q, qd, qdd, f_dis, n_sub=2)
+    gains = fsmc.batch_gains(fsmc.Gains.create(n_axes), C=[20.0, 45.0], D=[35.0, 70.0],
+                             g=[300.0, 800.0])
+    ref = numpy_metrics(plant, gains, sc, f_dis, dtype=np.float64, matrix=fm.matrix)
+    out = fsmc.sweep(plant, gains, sc, controller=fsmc.Controller(function_map=fm),
+                     keys=jax.random.split(jax.random.key(0), 1), metrics=METRICS,
+                     progress=False)
+    for m in METRICS:
+        np.testing.assert_allclose(out[m][:, 0], ref[m], rtol=1e-10, err_msg=m)
+
+
 def test_numpy_peer_on_paper_noise_matches_fsmc():
     plant, gains, sc, ctrl, key = bench.problem(4, 300)
     keys = jax.random.split(key, 1)

@@ -3,9 +3,10 @@
 An independent implementation, vectorised over a batch of gain sets, that `fsmc bench`
 times against `fsmc.sweep` and the tests check against `fsmc` in float64. It imports nothing
 of the package (only NumPy), so that a change to the package's loop cannot silently change
-its reference. It covers the paper case only: the eq. 26 map, the ``dob_function`` estimator (either
-discretisation), linear reaching (eq. 7), smooth saturation, the quantised sensor
-with the filtered backward difference, no environment (docs/model.md, sections 1-4).
+its reference. It covers a linear role map of any n (default: the paper's eq. 26), the
+``dob_function`` estimator (either discretisation), linear reaching (eq. 7), smooth
+saturation, the quantised sensor with the filtered backward difference, no environment
+(docs/model.md, sections 1-4 and 8).
 """
 
 from __future__ import annotations
@@ -16,20 +17,23 @@ TM = np.array([[1.0, 1.0, 1.0], [1.0, -1.0, 0.0], [1.0, 0.0, -1.0]])  # eq. 26
 
 
 def numpy_metrics(plant, gains, scenario, f_dis, *, dtype=np.float32,
-                  dob_discretisation: str = "exact") -> dict[str, np.ndarray]:
+                  dob_discretisation: str = "exact", matrix=None) -> dict[str, np.ndarray]:
     """The closed loop of docs/model.md, sections 1, 2 and 4, in plain NumPy, vectorised
     over a batch.
 
-    Paper case only: eq. 26 map, ``dob_function`` estimator, linear reaching (eq. 7), smooth
-    saturation, quantised sensor with the filtered backward difference, no environment.
-    ``gains`` is a `fsmc.Gains` batch (each field (B, 3)); ``plant`` a single `fsmc.Plant`;
-    ``scenario`` supplies dt, n_sub, q0, qd0 and the references; ``f_dis`` (N, 3) [N] is the
+    A linear map ``matrix`` (n, n) (default eq. 26), ``dob_function`` estimator, linear
+    reaching (eq. 7), smooth saturation, quantised sensor with the filtered backward
+    difference, no environment. ``gains`` is a `fsmc.Gains` batch (each field (B, n));
+    ``plant`` a single `fsmc.Plant` of n axes; ``scenario`` supplies dt, n_sub, q0, qd0 and
+    the references; ``f_dis`` (N, n) [N] is the
     whole disturbance per sample (deterministic part plus held noise), shared by the batch.
     Returns ``rms_error``, ``max_error``, ``rms_force``, ``chattering`` (each (B,)) and
     ``diverged`` (B,) bool, defined as in `fsmc.evaluate` (a diverged run scores ``inf``).
     """
     cast = lambda a: np.asarray(a, dtype=dtype)
-    tm, tm_inv = cast(TM), cast(np.linalg.inv(TM))
+    tm_f64 = TM if matrix is None else np.asarray(matrix, dtype=float)
+    tm, tm_inv = cast(tm_f64), cast(np.linalg.inv(tm_f64))
+    axes = tm.shape[0]
     dt = cast(scenario.dt)
     n_sub = int(scenario.n_sub)
     h = dt / dtype(n_sub)
@@ -51,18 +55,18 @@ def numpy_metrics(plant, gains, scenario, f_dis, *, dtype=np.float32,
         friction = vis * v + cou * np.tanh(v / v_s)
         return (force - friction - (grav + fd)) / mass
 
-    q = np.broadcast_to(cast(scenario.q0), (b, 3)).copy()
-    qd = np.broadcast_to(cast(scenario.qd0), (b, 3)).copy()
+    q = np.broadcast_to(cast(scenario.q0), (b, axes)).copy()
+    qd = np.broadcast_to(cast(scenario.qd0), (b, axes)).copy()
     q_m, qd_m = quantise(q), qd.copy()
     # the observer's velocity gain: g ("sampled") or (1 - a)/dt ("exact")
     L = g if dob_discretisation == "sampled" else (one - a) / dt
     z = L * (qd_m @ tm.T)  # d_hat_0 = 0
     diverged = np.zeros(b, bool)
-    e2 = np.zeros((b, 3), dtype)
-    e_max = np.zeros((b, 3), dtype)
-    f2 = np.zeros((b, 3), dtype)
-    df = np.zeros((b, 3), dtype)
-    f_last = np.zeros((b, 3), dtype)
+    e2 = np.zeros((b, axes), dtype)
+    e_max = np.zeros((b, axes), dtype)
+    f2 = np.zeros((b, axes), dtype)
+    df = np.zeros((b, axes), dtype)
+    f_last = np.zeros((b, axes), dtype)
     phi_ref_all, phid_ref_all, phidd_ref_all = q_ref @ tm.T, qd_ref @ tm.T, qdd_ref @ tm.T
     for k in range(n):
         phi_ref, phid_ref = phi_ref_all[k], phid_ref_all[k]
@@ -100,10 +104,10 @@ def numpy_metrics(plant, gains, scenario, f_dis, *, dtype=np.float32,
         q_m, qd_m = np.where(keep, q_m, q_m_new), np.where(keep, qd_m, qd_m_new)
         z = np.where(keep, z, z_new)
     out = {
-        "rms_error": np.sqrt(e2.sum(axis=1) / (3 * n)),
+        "rms_error": np.sqrt(e2.sum(axis=1) / (axes * n)),
         "max_error": e_max.max(axis=1),
-        "rms_force": np.sqrt(f2.sum(axis=1) / (3 * n)),
-        "chattering": df.sum(axis=1) / (3 * max(n - 1, 1)),
+        "rms_force": np.sqrt(f2.sum(axis=1) / (axes * n)),
+        "chattering": df.sum(axis=1) / (axes * max(n - 1, 1)),
     }
     out = {k: np.where(diverged, np.inf, v) for k, v in out.items()}
     out["diverged"] = diverged
