@@ -58,16 +58,16 @@ QUICK = dict(
 
 
 def scenario_disturbance(scenario, key) -> np.ndarray:
-    """The total disturbance (N, 3) [N] that `fsmc.simulate` applies for ``key``: the
+    """The total disturbance (N, n) [N] that `fsmc.simulate` applies for ``key``: the
     scenario's deterministic ``f_dis`` plus its held white noise, drawn as the simulator
-    draws it (split the key; standard normals of shape (blocks, 3) from the first half, each
+    draws it (split the key; standard normals of shape (blocks, n) from the first half, each
     held ``dis_hold`` samples), so that the NumPy peer is fed exactly the same forces."""
     import jax
 
     n, hold = scenario.n_steps, scenario.dis_hold
     dis_key = jax.random.split(key)[0]
     dtype = np.asarray(scenario.q_ref).dtype
-    normals = np.asarray(jax.random.normal(dis_key, (-(-n // hold), 3), dtype))
+    normals = np.asarray(jax.random.normal(dis_key, (-(-n // hold), scenario.n), dtype))
     mixed = normals @ np.asarray(scenario.dis_mix, dtype).T
     held = float(scenario.dis_std) * np.repeat(mixed, hold, axis=0)[:n]
     return np.asarray(scenario.f_dis) + held

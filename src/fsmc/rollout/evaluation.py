@@ -2,7 +2,7 @@
 
 `rollout_metrics` drives the one step (`fsmc.rollout.step`) over the scenario and carries
 only the running sums of the requested metrics. It takes records with leading batch axes
-(gains (B, 1, 3) against keys (1, K), plants (1, E, 3), ...), so one call evaluates a whole
+(gains (B, 1, n) against keys (1, K), plants (1, E, n), ...), so one call evaluates a whole
 batch leg-first; `evaluate` is its checked, jitted single-run form. The numbers equal
 `fsmc.metrics` applied to `simulate`'s trajectory, except that a run that diverged (or whose
 values break their rules, which is only detectable at run time under tracing) scores
