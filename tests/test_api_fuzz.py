@@ -18,6 +18,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 import fsmc
+from fsmc._pytree import concrete
 
 FUZZ = dict(derandomize=True, deadline=None, database=None,
             suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
@@ -50,7 +51,7 @@ def _expected_ok(value, shape) -> bool:
 def test_replace_names_the_field_or_stores_the_value(record, field, value):
     rec = fsmc.paper_gains() if record == "gains" else fsmc.paper_plant()
     name = field.draw(st.sampled_from(sorted(type(rec).specs())))
-    shape = type(rec).specs()[name].shape
+    shape = concrete(type(rec).specs()[name].shape, rec.n)  # (n,) per axis, here the paper's 3
     try:
         new = rec.replace(**{name: value})
     except ValueError as err:
@@ -215,7 +216,7 @@ def test_explicit_hostile_cases():
     assert out["rms_error"].dtype == jnp.float64 and np.isfinite(float(out["rms_error"]))
     from fsmc.rollout import simulation
 
-    assert simulation.trajectory_bytes(20_000_000) > simulation.TRAJECTORY_WARN_BYTES  # 2,000 s
+    assert simulation.trajectory_bytes(20_000_000, n_axes=3) > simulation.TRAJECTORY_WARN_BYTES  # 2,000 s
 
 
 def test_a_trajectory_that_needs_gigabytes_warns(monkeypatch):

@@ -93,6 +93,7 @@ TINY = dict(
     memory_batch=2, memory_horizons=(0.002, 0.005), rss=True,
     batch_sizes=(2, 4), batch_steps=30, batch_numpy_steps=10,
     workers=False,  # the fresh processes are tested below, once each
+    axes_batch=2, axes_steps=10,
 )
 
 
@@ -108,6 +109,7 @@ def test_quick_path_tiny(tmp_path):
     for row in r["memory"]["horizons"]:
         assert row["reverse"]["peak_bytes"] > 0
     assert [row["batch"] for row in r["batch_sizes"]["rows"]] == [2, 4]
+    assert set(r["axes"]["rows"]) == {"1", "2", "3", "6", "12"}
     assert (tmp_path / "throughput.png").stat().st_size > 1000
     assert json.loads((tmp_path / "bench.json").read_text())["dtype"] == "float64"
     table = bench.format_table(r)

@@ -19,7 +19,8 @@ import pytest
 from fsmc import _files as files
 from fsmc.app import cli, jobs
 from fsmc._files import OutputDir, OutputError
-from fsmc.tuning import checkpoint, study
+from fsmc.studies import study
+from fsmc.tuning import checkpoint
 from fsmc.tuning import sequences
 from helpers import checkpoint_state
 

@@ -299,7 +299,8 @@ def run_benchmarks(sizes: dict = FULL, out: str | None = None) -> dict:
                                               sizes["batch_numpy_steps"])
     from fsmc.app.bench_axes import bench_axes
 
-    result["axes"] = bench_axes(sizes["axes_batch"], sizes["axes_steps"], sizes["repeats"])
+    if "axes_batch" in sizes:
+        result["axes"] = bench_axes(sizes["axes_batch"], sizes["axes_steps"], sizes["repeats"])
     result["wall_seconds"] = time.perf_counter() - t0
     if out is not None:
         os.makedirs(out, exist_ok=True)

@@ -63,10 +63,13 @@ ALL = {
 
 
 def summary(traj: Trajectory, coordinates: tuple[str, ...] | None = None) -> dict[str, float]:
-    """All scalar metrics, per coordinate too (named by ``coordinates``, default
-    `coordinate_names`; a machine's own in `fsmc.Machine.coordinate_names`), as Python floats."""
+    """All scalar metrics, per coordinate too (named by ``coordinates``; default: the paper's
+    `PAPER_COORDINATES` for three coordinates, `coordinate_names` otherwise; a machine's own
+    are `fsmc.Machine.coordinate_names`), as Python floats."""
     n = traj.phi.shape[-1]
-    names = coordinate_names(n) if coordinates is None else tuple(coordinates)
+    if coordinates is None:  # the paper's names for its three coordinates, else phi1..n
+        coordinates = PAPER_COORDINATES if n == len(PAPER_COORDINATES) else coordinate_names(n)
+    names = tuple(coordinates)
     if len(names) != n:
         raise ValueError(f"summary: {len(names)} coordinate names for n = {n} coordinates")
     out = {name: float(fn(traj)) for name, fn in ALL.items()}
