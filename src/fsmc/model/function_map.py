@@ -64,13 +64,22 @@ def _check_rank(matrix: np.ndarray, what: str) -> None:
         )
 
 
+DENSE_DOT = 10  # a dense map of this many coordinates or more is applied as one dot (measured:
+# at n = 12 a dot is 1.4x faster than the elementwise sums, at n = 8 the sums are 1.3x faster)
+
+
 def matvec_rows(matrix: tuple[tuple[float, ...], ...], entries) -> tuple:
     """The rows of ``matrix @ v`` for a constant matrix, from the entries ``v[j]`` (arrays of
     any shape): sums of entries scaled by Python floats, unit coefficients as plain additions.
 
     The same products and sums as a dot, but elementwise: a (B, 3) x (3, 3) dot is a small
-    matmul that XLA:CPU runs several times slower than the fused elementwise form.
+    matmul that XLA:CPU runs several times slower than the fused elementwise form. A dense map
+    of `DENSE_DOT` or more coordinates (n^2 terms) is applied as one dot instead.
     """
+    if len(matrix) >= DENSE_DOT and all(c != 0.0 for row in matrix for c in row):
+        x = jnp.stack(jnp.broadcast_arrays(*entries), axis=-1)
+        y = x @ jnp.asarray(matrix, dtype=x.dtype).T
+        return tuple(y[..., i] for i in range(len(matrix)))
     rows = []
     for row in matrix:
         acc = None
