@@ -41,7 +41,7 @@ class Environment(Record):
         """Checks the mode and width; scalars broadcast to the n axes (n from ``n`` or the
         arrays given; with scalars alone they stay scalars and stand for every axis of the
         plant the environment meets). Arrays of different lengths are refused, naming them."""
-        if mode not in MODES:
+        if not isinstance(mode, str) or mode not in MODES:
             raise ValueError(f"Environment.mode must be one of {MODES}, got {mode!r}")
         if isinstance(width, bool) or not isinstance(width, (int, float)) or not (
                 math.isfinite(width) and width > 0):

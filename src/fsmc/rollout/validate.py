@@ -69,8 +69,9 @@ def _check_record(rec, batch_ndim: int = 0, n: int | None = None, *, scalar_ok=F
     """Types, shapes and values of ``rec``'s fields; per-axis fields must have n entries
     (n of the record's first per-axis field when not given; scalars too with ``scalar_ok``)."""
     owner = type(rec).__name__
-    if n is None:
-        n = next((v for v in _sizes(rec, batch_ndim).values() if v is not None), None)
+    if n is None:  # the size most fields have; a field of another size is named below
+        sizes = [v for v in _sizes(rec, batch_ndim).values() if v is not None]
+        n = max(sizes, key=sizes.count) if sizes else None
     for name, sp in type(rec).specs().items():
         value = getattr(rec, name)
         _check_type(owner, name, value)
@@ -129,7 +130,7 @@ def check_environment(env: Environment | None, n: int | None = None) -> None:
                 raise ValueError(f"Environment.{name} has {size} entries but the plant has "
                                  f"n = {n} axes")
     _check_record(env, 0, n, scalar_ok=True)
-    if env.mode not in MODES:
+    if not isinstance(env.mode, str) or env.mode not in MODES:
         raise ValueError(f"Environment.mode must be one of {MODES}, got {env.mode!r}")
     w = env.width
     if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w > 0):

@@ -240,7 +240,8 @@ def from_dict(data: dict, name: str = "study", base: Path | None = None, **overr
     zero = [p for p in t["params"] if p in g0.specs() and p != "alpha"
             and float(getattr(g0, p).min()) <= 0]
     if zero:
-        raise ValueError(f"{name}: tune.params: {zero} are 0 in the start gains ([gains]) and "
+        where = ", ".join(f"gains.{p} = {getattr(g0, p).tolist()}" for p in zero)
+        raise ValueError(f"{name}: tune.params: {zero} are 0 in the start gains ({where}) and "
                          "cannot be tuned in log space; give them a positive start value")
     if t["weights"] is not None and not all(isinstance(w, _num) and not isinstance(w, bool)
                                             for w in t["weights"]):
