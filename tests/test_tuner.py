@@ -167,9 +167,9 @@ def test_resume_after_interruption_equals_uninterrupted(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="different run"):
         fsmc.tune(PLANT, GAINS, SC, checkpoint_dir=tmp_path, **dict(kw, estimator="spsa"))
     # so is a checkpoint of another fsmc version (its tuner may ask for other evaluations)
-    import fsmc._version  # the one place the version is written (the tuner's fingerprint reads it)
+    from fsmc import _version  # the one place the version is written (the fingerprint reads it)
 
-    monkeypatch.setattr(fsmc._version, "__version__", fsmc.__version__ + ".other")
+    monkeypatch.setattr(_version, "__version__", fsmc.__version__ + ".other")
     with pytest.raises(ValueError, match="different run"):
         fsmc.tune(PLANT, GAINS, SC, checkpoint_dir=tmp_path, **kw)
     monkeypatch.undo()
