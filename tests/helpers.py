@@ -29,10 +29,16 @@ def hold_scenario(n, dt=1e-4, q0=(0.0, 0.0, 0.0), f_dis=None, **kw):
                                      q0=jnp.asarray(q0), qd0=jnp.zeros(3), **kw)
 
 
+def host_devices_flags(count: int) -> str:
+    """``XLA_FLAGS`` for ``count`` CPU host devices, keeping the suite's own flags."""
+    return " ".join(filter(None, [os.environ.get("XLA_FLAGS"),
+                                  f"--xla_force_host_platform_device_count={count}"]))
+
+
 def run_on_two_host_devices(script: str, timeout: float = 300) -> dict:
     """Run ``script`` in a fresh interpreter with two CPU host devices; the JSON object on its
     last stdout line."""
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=host_devices_flags(2))
     proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
                           text=True, timeout=timeout)
     assert proc.returncode == 0, proc.stderr[-3000:]

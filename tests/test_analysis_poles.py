@@ -67,7 +67,7 @@ def test_loop_without_estimator_has_eq7s_sampled_data_poles(poles, key):
 def test_exact_dob_adds_a_pole_at_minus_g_and_keeps_the_others(poles, key):
     C, D, g = SETS[key]
     expected = np.append(poles["none", key], -g)
-    assert close(poles["exact", key], expected, 0.005)
+    assert close(poles["exact", key], expected, 1e-9)  # measured: 5e-11 at the paper gains
     assert not close(poles["sampled", key], expected, 0.005)
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import fsmc
+from fsmc import analysis as an
 from fsmc.app import analyze, cli
 
 
@@ -25,13 +26,20 @@ def test_run_analysis_writes_json_figures_and_tables(tmp_path):
     none, dob = data["results"]["paper"]["none"], data["results"]["paper"]["dob_function/sampled"]
     assert none["gain_margin_decrease_db"] == [None, None, None]  # no low-frequency crossover
     assert none["delays"] == 0 and len(none["poles"]) == 6
-    np.testing.assert_allclose(sorted(p[0] for p in none["poles"])[::3], [-50.31, -29.93], atol=0.01)
+    # the numbers the report must hold, derived rather than copied: eq. 7's sampled-data poles
+    # in closed form without estimator and for the exact DOB (plus exactly -g), and for the
+    # sampled DOB the poles `fsmc.linearize` gives (its frequency response is checked against
+    # simulation in tests/test_analysis_linearize.py)
+    eq7 = np.sort(an.compare.eq7_sampled_poles(30.0, 1.0, 50.0, 1e-4).real)
+    np.testing.assert_allclose(sorted(p[0] for p in none["poles"])[::3], eq7, rtol=1e-9)
     assert all(55 < pm < 90 for pm in dob["phase_margin_deg"])
-    assert dob["poles_text"].startswith("-31.3 (x3), -46.7 (x3), -515.3 (x3)")
-    # the exact discretisation keeps the designed poles: -C/Q, -D and -g (paper gains 30, 50, 500)
+    lin = an.linearize(an.compare.exact_model(fsmc.paper_plant()), sets["paper"],
+                       controller=ctrls["dob_function/sampled"])
+    p = an.poles(lin)
+    assert dob["poles_text"].startswith(an.compare.format_poles(np.asarray(p.s)[~np.asarray(p.delay)]))
     exact = data["results"]["paper"]["dob_function/exact"]
-    np.testing.assert_allclose(sorted(p[0] for p in exact["poles"])[::3], [-500.0, -50.0, -30.0],
-                               rtol=0.01)
+    np.testing.assert_allclose(sorted(p[0] for p in exact["poles"])[::3],
+                               np.sort(np.append(eq7, -500.0)), rtol=1e-9)
     for name in ("bode_S_paper.png", "bode_T_paper.png", "bode_disturbance_error_paper.png",
                  "poles_paper.png", "analysis.md"):
         assert (tmp_path / name).stat().st_size > 0 and name in res["files"]

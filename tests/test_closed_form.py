@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import fsmc
+from fsmc import analysis as an
 from helpers import exact_plant, hold_scenario
 
 ESTIMATORS = ("previous", "dob_function", "dob_robot", "none")
@@ -97,9 +98,19 @@ def test_dob_rejects_disturbance_that_acceleration_control_does_not():
     run = lambda est: fsmc.simulate(plant, gains, sc, controller=fsmc.Controller(estimator=est, ideal_sensor=True))
     e_dob = float(fsmc.metrics.max_error(run("dob_function")))
     e_none = float(fsmc.metrics.max_error(run("none")))
-    # "none": steady error of the z coordinate is 3 f / (m C D) with Q = 1
+    # "none": the z coordinate's error is the sampled-data closed form of eq. 7 driven by
+    # d_phi = 3 f / m (fsmc.analysis.compare.eq7_sampled_matrices), sample by sample, and
+    # tends to the steady error 3 f / (m C D) with Q = 1 (sampling leaves the steady state)
     m = float(plant.mass_nominal[0])
     steady = 3 * 2.0 / (m * 30.0 * 50.0)
+    A, B, Cy, _ = an.compare.eq7_sampled_matrices(30.0, 1.0, 50.0, 1e-4)
+    x, want = np.zeros(2), np.zeros(n)
+    for k in range(n):
+        want[k] = -(Cy @ x)[0]
+        x = A @ x + B[:, 0] * (3 * 2.0 / m)
     traj = run("none")
-    np.testing.assert_allclose(float(-(traj.phi - traj.phi_ref)[-1, 0]), steady, rtol=2e-2)
+    got = -np.asarray(traj.phi - traj.phi_ref)[:, 0]
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * steady)  # measured: 7e-14
+    # the transient left after 0.3 s at the slower pole -C: about exp(-0.3 C) = 1.2e-4
+    np.testing.assert_allclose(got[-1], steady, rtol=5 * np.exp(-0.3 * 30.0))
     assert e_dob < 0.1 * e_none

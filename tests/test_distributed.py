@@ -17,6 +17,7 @@ import jax
 import numpy as np
 
 import fsmc
+from helpers import host_devices_flags
 
 WORKER = r"""
 import json, sys
@@ -50,7 +51,7 @@ def test_two_process_sweep_equals_single_process(tmp_path):
     script = tmp_path / "worker.py"
     script.write_text(WORKER)
     env = dict(os.environ, JAX_PLATFORMS="cpu",
-               XLA_FLAGS="--xla_force_host_platform_device_count=2")
+               XLA_FLAGS=host_devices_flags(2))
     port = str(_free_port())
     procs = [subprocess.Popen([sys.executable, str(script), port, str(i)], env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -27,6 +27,7 @@ import pytest
 
 from fsmc import _files as files
 from fsmc.app import cli, jobs
+from helpers import host_devices_flags
 
 pytestmark = pytest.mark.slow  # real processes: one cold run (about 20-35 s here), then restarts
 
@@ -70,7 +71,7 @@ sys.exit(cli.main(sys.argv[1:]))
 def _env(cache) -> dict:
     env = dict(os.environ)
     env.update(JAX_PLATFORMS=jax.default_backend(), JAX_ENABLE_X64="1", MPLBACKEND="Agg",
-               XLA_FLAGS=f"--xla_force_host_platform_device_count={jax.device_count()}",
+               XLA_FLAGS=host_devices_flags(jax.device_count()),
                JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
     return env

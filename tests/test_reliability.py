@@ -13,6 +13,7 @@ import subprocess
 import sys
 import time
 
+import jax
 import numpy as np
 import pytest
 
@@ -23,6 +24,13 @@ from fsmc.studies import study
 from fsmc.tuning import checkpoint
 from fsmc.tuning import sequences
 from helpers import checkpoint_state
+
+# Every XLA compilation in this process (JAX's monitoring events): a refusal "before anything
+# compiles" is checked by count, not by the wall clock.
+COMPILES: list[float] = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, duration, **_: COMPILES.append(duration)
+    if event == "/jax/core/compile/backend_compile_duration" else None)
 
 
 def _no_temporaries(folder) -> None:
@@ -303,11 +311,17 @@ def test_seed_2_32_would_be_the_same_key_as_0():
 ])
 def test_oversized_studies_are_refused_with_the_key_and_the_estimate(table, key, value, what):
     data = {table: {key: value}}
-    t0 = time.perf_counter()
+    compiled = len(COMPILES)
     with pytest.raises(ValueError, match=rf"{table}\.{key}.* too large: .*about [0-9.e+]+ "
                                          rf"\w+ .*{what}.*limit is"):
         study.from_dict(data)
-    assert time.perf_counter() - t0 < 5
+    assert len(COMPILES) == compiled  # refused from the estimate, before anything compiles
+
+
+def test_the_compile_count_sees_a_compilation():
+    before = len(COMPILES)
+    jax.jit(lambda x: x * 3.0 + 1.0)(np.arange(7.0))
+    assert len(COMPILES) > before
 
 
 def test_default_study_estimate_is_modest():
@@ -393,10 +407,9 @@ def test_vectorised_halton_equals_the_loop(n, dim, seed):
     np.testing.assert_array_equal(sequences.halton(n, dim, seed), want)
 
 
-def test_vectorised_halton_is_fast_and_checks_its_input():
-    t0 = time.perf_counter()
-    u = sequences.halton(200_000, 4, 0)
-    assert time.perf_counter() - t0 < 5 and u.shape == (200_000, 4)
+def test_vectorised_halton_checks_its_input():
+    u = sequences.halton(200_000, 4, 0)  # its speed is the benchmark's business, not a test's
+    assert u.shape == (200_000, 4)
     assert np.all((u >= 0) & (u < 1))
     with pytest.raises(ValueError, match="16 dimensions"):
         sequences.halton(3, 17, 0)

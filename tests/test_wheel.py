@@ -78,12 +78,6 @@ def test_commands_run_from_a_wheel_in_a_fresh_environment(wheel, tmp_path):
     work = tmp_path / "work"
     work.mkdir()
 
-    def run(*argv):
-        r = subprocess.run([str(py), "-m", "fsmc.app.cli", *argv, "--no-progress"], cwd=work,
-                           env=env, capture_output=True, text=True, timeout=600)
-        assert r.returncode == 0, r.stderr[-3000:]
-        return r.stdout
-
     probe = subprocess.run([str(py), "-c", "import sys, jax, numpy, fsmc; print(fsmc.__file__); "
                             "print(jax.__file__); print(*sys.path, sep='\\n')"], cwd=work,
                            env=env, capture_output=True, text=True, timeout=300)
@@ -97,10 +91,20 @@ def test_commands_run_from_a_wheel_in_a_fresh_environment(wheel, tmp_path):
     assert not any(p and Path(p).resolve().is_relative_to(SRC.resolve()) for p in path), path
     (work / "small.toml").write_text("[scenario]\nhorizon = 0.02\n[tune]\nensemble = 2\n"
                                      "holdout = 2\nsimulations = 120\n")
-    assert "held-out RMS error" in run("tune", "small.toml", "--out", "tune")
-    run("sweep", "small.toml", "--grid", "C=10:100:2", "--grid", "D=10:100:2", "--keys", "1",
-        "--out", "sweep")
-    run("identify", "--out", "identify")
-    run("analyze", "small.toml", "--out", "analyze")
+    # the four commands in one interpreter (each still through the wheel's `fsmc.app.cli`):
+    # a fresh interpreter per command would only add its start-up and compilation time
+    commands = [["tune", "small.toml", "--out", "tune"],
+                ["sweep", "small.toml", "--grid", "C=10:100:2", "--grid", "D=10:100:2", "--keys",
+                 "1", "--out", "sweep"],
+                ["identify", "--out", "identify"],
+                ["analyze", "small.toml", "--out", "analyze"]]
+    driver = ("import sys\nfrom fsmc.app import cli\n"
+              f"for argv in {commands!r}:\n"
+              "    rc = cli.main(argv + ['--no-progress'])\n"
+              "    assert rc in (0, None), (argv, rc)\n")
+    r = subprocess.run([str(py), "-c", driver], cwd=work, env=env, capture_output=True, text=True,
+                       timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "held-out RMS error" in r.stdout
     for f in ("tune/result.json", "sweep/sweep.json", "identify/plant.toml", "analyze/analysis.md"):
         assert (work / f).stat().st_size > 0, f

@@ -24,17 +24,29 @@ class Objective:
 
     name: str
     fn: Callable
+    # ``values = from_metrics(rollout_metrics(...))`` where the objective is a function of the
+    # metrics (every named objective): the tuner then takes the objective and the held-out
+    # report from one rollout, with one compiled program for both.
+    from_metrics: Callable | None = None
 
     def __call__(self, *args):
         return self.fn(*args)
 
 
-def _metric_objective(names: tuple[str, ...], weights: tuple[float, ...]) -> Callable:
-    def fn(plant, gains, scenario, keys, env, ctrl):
-        out = rollout_metrics(plant, gains, scenario, keys, env, ctrl, metrics=names)
+def _metric_reduce(names: tuple[str, ...], weights: tuple[float, ...]) -> Callable:
+    def reduce(out):
         value = sum(w * out[n] for n, w in zip(names, weights))
         # a diverged run freezes its state, and a frozen state can score well: reject it
         return jnp.where(out["diverged"], jnp.inf, value)
+
+    return reduce
+
+
+def _metric_objective(names: tuple[str, ...], weights: tuple[float, ...]) -> Callable:
+    reduce = _metric_reduce(names, weights)
+
+    def fn(plant, gains, scenario, keys, env, ctrl):
+        return reduce(rollout_metrics(plant, gains, scenario, keys, env, ctrl, metrics=names))
 
     return fn
 
@@ -108,7 +120,7 @@ def make_objective(objective, weights=None) -> Objective:
 def _metric(names: tuple, ws: tuple) -> Objective:
     """One `Objective` per (names, weights), so that compiled rollouts are shared."""
     label = names[0] if len(names) == 1 and ws == (1.0,) else "+".join(f"{w:g}*{n}" for n, w in zip(names, ws))
-    return Objective(label, _metric_objective(names, ws))
+    return Objective(label, _metric_objective(names, ws), _metric_reduce(names, ws))
 
 
 def parse_risk(risk: str) -> tuple[str, float]:

@@ -68,12 +68,14 @@ def non_dominated(err: np.ndarray, eff: np.ndarray) -> np.ndarray:
 
 @functools.lru_cache(maxsize=16)
 def _pair_objective(error: str, effort: str) -> Objective:
-    def fn(plant, gains, scenario, keys, env, ctrl):
-        out = rollout_metrics(plant, gains, scenario, keys, env, ctrl, metrics=(error, effort))
+    def reduce(out):
         v = jnp.stack([out[error], out[effort]], axis=-1)
         return jnp.where(out["diverged"][..., None], jnp.inf, v)
 
-    return Objective(f"pareto({error},{effort})", fn)
+    def fn(plant, gains, scenario, keys, env, ctrl):
+        return reduce(rollout_metrics(plant, gains, scenario, keys, env, ctrl, metrics=(error, effort)))
+
+    return Objective(f"pareto({error},{effort})", fn, reduce)
 
 
 def tune_pareto(plant, gains0, scenario, *, simulations: int = 16000, weightings: int = 8,
@@ -108,9 +110,9 @@ def tune_pareto(plant, gains0, scenario, *, simulations: int = 16000, weightings
     keys = search.KeyStream(key)
 
     def values(U, ks):
-        Up, B = P._pad(U)
+        B = len(U)
         (m,) = P.recorder.call(B * len(ks), ((B, len(ks), 2),),
-                               lambda: (np.asarray(P._matrix_jit(Up, ks)[0])[:B],))
+                               lambda: (P.objective_matrix(U, ks),))
         return m
 
     ref = values(np.full((1, d), 0.5), keys.next(E))[0]  # (E, 2)

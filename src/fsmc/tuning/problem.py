@@ -101,9 +101,12 @@ class Recorder:
 class Problem:
     """The pure, jitted pieces of a tuning problem and its counted evaluations.
 
-    Every evaluation is one leg-first rollout of a batch: B gain sets against E members
-    (gains (B, 1, n), member plants (1, E, n), keys (1, E)), or M gain sets paired with M
-    members (the zeroth-order directions)."""
+    Every forward evaluation is one leg-first rollout of a batch of rows, each a gain point
+    and a member key (its disturbance key and plant draw): B gain sets against E members
+    are B x E rows, M gain sets paired with M members (the zeroth-order directions) M rows,
+    the held-out report B x H rows with every metric; all through one compiled program per
+    padded row count (`ROW_BUCKET`). The pathwise gradient is a separate program, compiled
+    when the gradient stage first runs."""
 
     def __init__(self, plant: Plant, space: Space, scenario: Scenario, controller: Controller,
                  environment: Environment | None, objective: Objective, risk: tuple,
@@ -149,20 +152,36 @@ class Problem:
         return lambda *args: fn(*args, dyn)
 
     @property
-    def _matrix_jit(self):
-        return self._shared("matrix")
-
-    @property
-    def _paired_jit(self):
-        return self._shared("paired")
-
-    @property
     def _grad_jit(self):
         return self._shared("grad")
 
-    @property
-    def _report_jit(self):
-        return self._shared("report")
+    # ------------------------------------------------------------ rows
+    # Every forward evaluation (training matrix, paired directions, selection, held-out
+    # report) is a batch of independent rows: a gain point, a disturbance key and a plant.
+    # The rows are padded to a power of two of at least ROW_BUCKET, so that one (rarely two)
+    # compiled programs serve a whole run whatever its population, ensemble stage and
+    # held-out size (each compile costs seconds; see `fsmc bench --tuners`).
+    def _rows(self, U, keys, with_metrics, plant=None):
+        """The forward program over rows (U (M, d), member keys (M,)): the objective values
+        (M, ...) and, ``with_metrics``, the metrics (M,) each. Each row's key gives its
+        disturbance key and its plant draw, or, with ``plant``, the key is the disturbance
+        key and ``plant`` every row's plant."""
+        U = np.asarray(U, dtype=self.dtype)
+        data = np.asarray(jax.random.key_data(keys))
+        M = len(U)
+        size = max(ROW_BUCKET, 1 << max(M - 1, 0).bit_length())
+        take = np.minimum(np.arange(size), M - 1)  # pad by repeating the last row
+        metrics = with_metrics or self.objective.from_metrics is not None
+        kind = ("rows_metrics" if metrics else "rows") + ("_plant" if plant is not None else "")
+        value, out = self._shared(kind)(U[take], data[take], plant)
+        return np.asarray(value)[:M], {k: np.asarray(v)[:M] for k, v in out.items()}
+
+    def objective_matrix(self, U, keys) -> np.ndarray:
+        """(B, E, ...) objective of each row of U under each member of keys; not counted."""
+        U = np.atleast_2d(np.asarray(U, dtype=self.dtype))
+        B, E = len(U), len(keys)
+        value, _ = self._rows(np.repeat(U, E, axis=0), jnp.tile(keys, B), False)
+        return value.reshape((B, E) + value.shape[1:])
 
     def loss_of(self, values: np.ndarray) -> np.ndarray:
         """Training loss log(risk) of member values (..., E); inf where any member diverged."""
@@ -185,10 +204,8 @@ class Problem:
 
     def values(self, U, keys) -> np.ndarray:
         """(B, E) member objectives; counted B x E."""
-        Up, B = self._pad(U)
-        E = len(keys)
-        (m,) = self.recorder.call(B * E, ((B, E),),
-                                  lambda: tuple(np.asarray(a)[:B] for a in self._matrix_jit(Up, keys)))
+        B, E = len(np.atleast_2d(U)), len(keys)
+        (m,) = self.recorder.call(B * E, ((B, E),), lambda: (self.objective_matrix(U, keys),))
         return m
 
     def loss(self, U, keys) -> np.ndarray:
@@ -231,11 +248,8 @@ class Problem:
         """(M,) objective of row m under keys[m]; counted M."""
         U = np.asarray(U, dtype=self.dtype)
         M = len(U)
-        pad = (-M) % 8
-        Up = np.concatenate([U, np.repeat(U[-1:], pad, 0)]) if pad else U
-        kp = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)]) if pad else keys
-        (v,) = self.recorder.call(M, ((M,),),
-                                  lambda: tuple(np.asarray(a)[:M] for a in self._paired_jit(Up, kp)))
+
+        (v,) = self.recorder.call(M, ((M,),), lambda: (self._rows(U, keys, False)[0],))
         return v
 
     def values_and_grads(self, U, keys) -> tuple[np.ndarray, np.ndarray]:
@@ -250,9 +264,12 @@ class Problem:
     def report(self, U, keys, plant: Plant | None = None) -> list[dict]:
         """Held-out mean metrics, the risk-reduced objective and each key's objective for
         each row of U, under ``keys`` (each with its plant draw, or ``plant`` for all)."""
-        Up, B = self._pad(np.atleast_2d(U))
-        out, obj = (self._report_jit if plant is None else self._shared("report_plant"))(
-            Up, keys, plant)
+        U = np.atleast_2d(np.asarray(U, dtype=self.dtype))
+        B, H = len(U), len(keys)
+        # each key with its own plant draw, as in training, or the user's plant for every key
+        value, out = self._rows(np.repeat(U, H, axis=0), jnp.tile(keys, B), True, plant)
+        obj = value.reshape(B, H)
+        out = {k: v.reshape(B, H) for k, v in out.items()}
         res = []
         for b in range(B):
             r = {m: float(np.mean(np.asarray(out[m][b]))) for m in METRICS}
@@ -268,6 +285,7 @@ class Problem:
 
 _JITTED: dict = {}
 ANALYSIS_CHUNK = 8
+ROW_BUCKET = 128  # the smallest padded batch of forward rows (about the cost of 32 on a CPU)
 
 
 def _loss_weights_fn(risk):
@@ -299,15 +317,22 @@ def _build(kind, params, controller, objective, risk, spread, constraints=()):
         gs = jax.tree_util.tree_map(lambda a: a[:, None], gains(U, g0))
         return objective(plants, gs, sc, kd[None], env, controller)
 
-    if kind == "matrix":
-        return jax.jit(lambda U, keys, dyn: (matrix(U, keys, dyn),))
-    if kind == "paired":
-        def paired(U, keys, dyn):
+    if kind.startswith("rows"):
+        def rows(U, key_data, plant_given, dyn):
             plant, g0, sc, env = dyn
-            plants, kd = members(keys, plant)
-            return (objective(plants, gains(U, g0), sc, kd, env, controller),)
+            gs, keys = gains(U, g0), jax.random.wrap_key_data(key_data)
+            if plant_given is None:
+                plants, kd = members(keys, plant)
+            else:  # the given plant for every row; the keys are the disturbance keys
+                plants, kd = plant_given, keys
+            if not kind.startswith("rows_metrics"):
+                return objective(plants, gs, sc, kd, env, controller), {}
+            out = rollout_metrics(plants, gs, sc, kd, env, controller, segment=sc.n_steps)
+            if objective.from_metrics is not None:
+                return objective.from_metrics(out), out
+            return objective(plants, gs, sc, kd, env, controller), out
 
-        return jax.jit(paired)
+        return jax.jit(rows)
     if kind == "grad":
         def one(u, keys, dyn):
             f = lambda v: matrix(v[None], keys, dyn)[0]
@@ -331,18 +356,4 @@ def _build(kind, params, controller, objective, risk, spread, constraints=()):
             return cons.values(plant, space_of(g0).gains(u, g0), controller, sc, constraints)
 
         return jax.jit(jax.vmap(crit, in_axes=(0, None)))
-    if kind in ("report", "report_plant"):
-        def report(U, keys, plant_override, dyn):
-            plant, g0, sc, env = dyn
-            if plant_override is None:
-                plants, kd = members(keys, plant)
-                plants = jax.tree_util.tree_map(lambda a: a[None], plants)
-            else:  # the user's plant for every key: disturbance keys as given
-                plants, kd = plant_override, keys
-            gs = jax.tree_util.tree_map(lambda a: a[:, None], gains(U, g0))
-            out = rollout_metrics(plants, gs, sc, kd[None], env, controller, segment=sc.n_steps)
-            obj = objective(plants, gs, sc, kd[None], env, controller)
-            return out, obj
-
-        return jax.jit(report)
     raise ValueError(kind)
