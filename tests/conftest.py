@@ -12,13 +12,10 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # 0 of 11 with NPROC=1 (README "Known issues"). The suite already runs one process per core.
 os.environ.setdefault("NPROC", "1")
 
-# XLA's backend at optimisation level 0: compilation dominates the suite's time (each rollout
-# program takes seconds to compile and milliseconds to run at the tests' horizons), and level 0
-# compiles about 40 % faster (tests/test_one_loop.py: 251 s -> 155 s, measured). The numbers
-# are IEEE operations either way (no fast math); the benchmark (`fsmc bench`) and the users run
-# at the default level. Subprocesses (CLI, notebooks, two-process runs) inherit it.
-os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"),
-                                                 "--xla_backend_optimization_level=0"]))
+# Not XLA's backend optimisation level 0, though it compiles about 40 % faster
+# (tests/test_one_loop.py: 251 s -> 155 s): it changes results at about 1e-9 relative (FMA
+# contraction), and the shipped record, generated at the default level, then differs from a
+# fresh one by 1.3e-9 (tests/test_own_machine.py, rtol 1e-9). The suite runs what users run.
 
 # No persistent compilation cache: with jaxlib 0.10.2 its executable (de)serialisation crashed
 # xdist workers (segmentation faults in executable.serialize() and in reading an entry) in
