@@ -30,7 +30,7 @@ def hold_scenario(n, dt=1e-4, q0=(0.0, 0.0, 0.0), f_dis=None, **kw):
 
 
 def host_devices_flags(count: int) -> str:
-    """``XLA_FLAGS`` for ``count`` CPU host devices, keeping the suite's own flags."""
+    """``XLA_FLAGS`` for ``count`` CPU host devices, keeping any flags already set."""
     return " ".join(filter(None, [os.environ.get("XLA_FLAGS"),
                                   f"--xla_force_host_platform_device_count={count}"]))
 

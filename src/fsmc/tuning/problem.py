@@ -160,27 +160,27 @@ class Problem:
     # report) is a batch of independent rows: a gain point, a disturbance key and a plant.
     # The rows are padded to a power of two of at least ROW_BUCKET, so that one (rarely two)
     # compiled programs serve a whole run whatever its population, ensemble stage and
-    # held-out size (each compile costs seconds; see `fsmc bench --tuners`).
-    def _rows(self, U, keys, with_metrics, plant=None):
-        """The forward program over rows (U (M, d), member keys (M,)): the objective values
-        (M, ...) and, ``with_metrics``, the metrics (M,) each. Each row's key gives its
-        disturbance key and its plant draw, or, with ``plant``, the key is the disturbance
-        key and ``plant`` every row's plant."""
+    # held-out size (each compile costs seconds).
+    def _rows(self, U, keys, with_metrics, plant=None, cols=None):
+        """The forward program over rows (U (M, d), member keys ``keys[cols]`` (M,)): the
+        objective values (M, ...) and, ``with_metrics``, the metrics (M,) each. Each row's key
+        gives its disturbance key and its plant draw, or, with ``plant``, the key is the
+        disturbance key and ``plant`` every row's plant. The rows are gathered on the host."""
         U = np.asarray(U, dtype=self.dtype)
         data = np.asarray(jax.random.key_data(keys))
+        data = data if cols is None else data[cols]
         M = len(U)
         size = max(ROW_BUCKET, 1 << max(M - 1, 0).bit_length())
         take = np.minimum(np.arange(size), M - 1)  # pad by repeating the last row
         metrics = with_metrics or self.objective.from_metrics is not None
-        kind = ("rows_metrics" if metrics else "rows") + ("_plant" if plant is not None else "")
-        value, out = self._shared(kind)(U[take], data[take], plant)
+        value, out = self._shared("rows_metrics" if metrics else "rows")(U[take], data[take], plant)
         return np.asarray(value)[:M], {k: np.asarray(v)[:M] for k, v in out.items()}
 
     def objective_matrix(self, U, keys) -> np.ndarray:
         """(B, E, ...) objective of each row of U under each member of keys; not counted."""
         U = np.atleast_2d(np.asarray(U, dtype=self.dtype))
         B, E = len(U), len(keys)
-        value, _ = self._rows(np.repeat(U, E, axis=0), jnp.tile(keys, B), False)
+        value, _ = self._rows(np.repeat(U, E, axis=0), keys, False, cols=np.tile(np.arange(E), B))
         return value.reshape((B, E) + value.shape[1:])
 
     def loss_of(self, values: np.ndarray) -> np.ndarray:
@@ -248,7 +248,6 @@ class Problem:
         """(M,) objective of row m under keys[m]; counted M."""
         U = np.asarray(U, dtype=self.dtype)
         M = len(U)
-
         (v,) = self.recorder.call(M, ((M,),), lambda: (self._rows(U, keys, False)[0],))
         return v
 
@@ -267,7 +266,8 @@ class Problem:
         U = np.atleast_2d(np.asarray(U, dtype=self.dtype))
         B, H = len(U), len(keys)
         # each key with its own plant draw, as in training, or the user's plant for every key
-        value, out = self._rows(np.repeat(U, H, axis=0), jnp.tile(keys, B), True, plant)
+        value, out = self._rows(np.repeat(U, H, axis=0), keys, True, plant,
+                                cols=np.tile(np.arange(H), B))
         obj = value.reshape(B, H)
         out = {k: v.reshape(B, H) for k, v in out.items()}
         res = []
@@ -317,7 +317,7 @@ def _build(kind, params, controller, objective, risk, spread, constraints=()):
         gs = jax.tree_util.tree_map(lambda a: a[:, None], gains(U, g0))
         return objective(plants, gs, sc, kd[None], env, controller)
 
-    if kind.startswith("rows"):
+    if kind in ("rows", "rows_metrics"):
         def rows(U, key_data, plant_given, dyn):
             plant, g0, sc, env = dyn
             gs, keys = gains(U, g0), jax.random.wrap_key_data(key_data)
@@ -325,7 +325,7 @@ def _build(kind, params, controller, objective, risk, spread, constraints=()):
                 plants, kd = members(keys, plant)
             else:  # the given plant for every row; the keys are the disturbance keys
                 plants, kd = plant_given, keys
-            if not kind.startswith("rows_metrics"):
+            if kind == "rows":
                 return objective(plants, gs, sc, kd, env, controller), {}
             out = rollout_metrics(plants, gs, sc, kd, env, controller, segment=sc.n_steps)
             if objective.from_metrics is not None:
