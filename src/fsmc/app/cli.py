@@ -202,6 +202,12 @@ def _add_analyze(subparsers) -> None:
     analyze.add_parser(subparsers)
 
 
+def _add_export(subparsers) -> None:
+    from fsmc.app import export_job
+
+    export_job.add_parser(subparsers)
+
+
 def _add_machines(subparsers) -> None:
     p = subparsers.add_parser(
         "machines", help="list the catalogue of machines (a study selects one: [machine] name)",
@@ -223,7 +229,7 @@ def _run_machines(args) -> int:
 
 
 SUBCOMMANDS = (_add_reproduce, _add_tune, _add_sweep, _add_identify, _add_analyze, _add_bench,
-               _add_machines)
+               _add_export, _add_machines)
 
 
 def build_parser() -> argparse.ArgumentParser:

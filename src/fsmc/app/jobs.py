@@ -256,6 +256,7 @@ def _run_tune_study(study: Study, out: OutputDir, progress: bool, tune_plots) ->
     result = {
         "study": study.name,
         "settings": study.values,
+        "system": study.tables,  # the system tables as given (fsmc export rebuilds the study)
         "simulations": {m: r.simulations for m, (r, _) in methods.items()},
         "holdout": {"paper": paper, **{m: r.holdout_after for m, (r, _) in methods.items()}},
         "improvement": {},

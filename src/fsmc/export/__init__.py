@@ -1,0 +1,179 @@
+"""From tuned gains to the machine: the controller as portable C, and its verification.
+
+- `c_controller(machine_or_plant, gains, controller, dt, out_dir)` writes the controller the
+  simulator runs as dependency-free C99 (``fsmc_controller.h``, ``fsmc_controller.c``), a
+  replay program (``replay.c``) and a ``Makefile``, and ``export.json`` (what produced it);
+- `verify(export, scenario)` compiles them with the system's C compiler, replays a simulated
+  run's measurements through the compiled controller and compares its forces with the
+  simulator's `Trajectory.force`, sample by sample.
+
+Example:
+    >>> m = fsmc.machines.get("paper")
+    >>> ex = fsmc.export.c_controller(m, m.gains, m.controller(), 1e-4, "controller")
+    >>> report = fsmc.export.verify(ex, fsmc.paper_scenario(horizon=1.0))
+    >>> report.max_rel_error            # about 1e-16: the simulator's forces in C
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from fsmc._version import __version__
+from fsmc.export import c_code, harness
+from fsmc.export.verification import Verification, verify
+from fsmc.model.controller import Controller
+from fsmc.model.gains import Gains
+from fsmc.model.plant import Plant
+
+FILES = (c_code.HEADER, c_code.SOURCE, harness.REPLAY, harness.MAKEFILE, "export.json")
+MANIFEST_FORMAT = "fsmc.Export/1"
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Export:
+    """An exported controller: where its files are and what they were made from."""
+
+    out_dir: Path
+    files: tuple[str, ...]
+    plant: Plant
+    gains: Gains
+    controller: Controller
+    dt: float
+    force_loop: bool
+    float32: bool
+    f_ref: np.ndarray
+    source: str
+
+    @property
+    def n(self) -> int:
+        return self.plant.n
+
+    def code_size(self) -> dict[str, int]:
+        """Bytes of the controller's header and source."""
+        return {f: (self.out_dir / f).stat().st_size for f in (c_code.HEADER, c_code.SOURCE)}
+
+
+def _unbatched(record, what: str, n: int) -> None:
+    for name, sp in type(record).specs().items():
+        v = np.asarray(getattr(record, name))
+        want = (n,) if sp.per_axis else ()
+        if v.shape != want:
+            raise ValueError(f"fsmc.export: {what}.{name} has shape {v.shape}; the exported "
+                             f"controller takes one {what} of {n} axes (shape {want})")
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"fsmc.export: {what}.{name} must be finite, got {v.tolist()}")
+
+
+def check_exportable(plant: Plant, gains: Gains, controller: Controller, dt) -> float:
+    """`ValueError` naming what cannot be exported; returns dt as a float."""
+    if not isinstance(controller, Controller):
+        raise ValueError(f"fsmc.export: controller must be a fsmc.Controller, got "
+                         f"{type(controller).__name__}")
+    fm = controller.function_map
+    if not fm.is_linear:
+        name = getattr(fm.phi_fn, "__qualname__", None) or repr(fm.phi_fn)
+        raise ValueError(
+            f"fsmc.export: the function map is a nonlinear map given as a Python function "
+            f"({name}); only a constant (linear) map, FunctionMap.linear(J), can be written "
+            "as C")
+    if controller.ideal_sensor:
+        raise ValueError("fsmc.export: Controller(ideal_sensor=True) reads the true velocity, "
+                         "which a real controller does not have; export ideal_sensor=False (the "
+                         "controller then filters its velocity from the measured positions)")
+    if not isinstance(plant, Plant):
+        raise ValueError(f"fsmc.export: machine_or_plant must be a fsmc.Machine or fsmc.Plant, "
+                         f"got {type(plant).__name__}")
+    if not isinstance(gains, Gains):
+        raise ValueError(f"fsmc.export: gains must be a fsmc.Gains, got {type(gains).__name__}")
+    n = plant.n
+    fm.check_size(n, "the plant")
+    _unbatched(plant, "plant", n)
+    _unbatched(gains, "gains", n)
+    if isinstance(dt, bool) or not isinstance(dt, (int, float, np.floating, np.integer)) \
+            and np.ndim(dt) != 0:
+        raise ValueError(f"fsmc.export: dt must be a number of seconds, got {dt!r}")
+    dt = float(np.asarray(dt))
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"fsmc.export: dt must be a positive number of seconds, got {dt!r}")
+    return dt
+
+
+def c_controller(machine_or_plant, gains: Gains | None = None, controller: Controller | None = None,
+                 dt: float | None = None, out_dir="fsmc_controller", *, force_loop: bool = False,
+                 f_ref=0.0, float32: bool = False, source: str = "") -> Export:
+    """Write the controller the simulator runs as C99 into ``out_dir``.
+
+    ``machine_or_plant``: a `fsmc.Machine` (its plant; its gains, controller and sample time
+    where those are not given) or a `fsmc.Plant`. ``gains``: one set of n gains. The
+    controller's function map must be linear (a Python function cannot be written as C), and
+    its sensor the quantised, filtered one (``ideal_sensor=False``). ``force_loop``: include
+    eq. 13's force loop, which the simulator runs when an environment is given (it is always
+    on with ``force_sensor="observer"``); ``f_ref`` [N] its function-space force reference
+    (a number or n values; the state's ``f_ref`` field). ``float32``: ``float`` arithmetic
+    and constants for targets without double. ``source``: the study or result that produced
+    the gains, named in the files.
+
+    Writes `FILES` (atomically, nothing outside ``out_dir``) and returns an `Export`. A value
+    that cannot be exported is a `ValueError` naming it, before anything is written.
+    """
+    from fsmc._files import OutputDir
+    from fsmc.machines.machine import Machine
+
+    if isinstance(machine_or_plant, Machine):
+        m = machine_or_plant
+        plant = m.plant
+        gains = m.gains if gains is None else gains
+        controller = m.controller() if controller is None else controller
+        dt = float(np.asarray(m.scenario.dt)) if dt is None else dt
+        source = source or f"machine {m.name!r}"
+    else:
+        plant = machine_or_plant
+        controller = Controller() if controller is None else controller
+        if gains is None or dt is None:
+            raise ValueError("fsmc.export.c_controller: give gains and dt with a plant (a "
+                             "fsmc.Machine supplies its own)")
+    dt = check_exportable(plant, gains, controller, dt)
+    if not isinstance(force_loop, bool):
+        raise ValueError(f"fsmc.export: force_loop must be a bool, got {force_loop!r}")
+    force_loop = force_loop or controller.force_sensor == "observer"
+    fr = np.asarray(f_ref, dtype=float)
+    if fr.shape not in ((), (plant.n,)) or not np.all(np.isfinite(fr)):
+        raise ValueError(f"fsmc.export: f_ref must be a finite number or {plant.n} numbers [N], "
+                         f"got {f_ref!r}")
+    fr = np.broadcast_to(fr, (plant.n,)).copy()
+    k = c_code.constants(plant, gains, controller, dt, force_loop=force_loop, f_ref=fr,
+                         float32=bool(float32))
+    texts = {
+        c_code.HEADER: c_code.header_text(k, gains, source),
+        c_code.SOURCE: c_code.source_text(k, gains, source),
+        harness.REPLAY: harness.replay_text(k),
+        harness.MAKEFILE: harness.makefile_text(),
+    }
+    from fsmc.tuning.result import gains_dict
+
+    manifest = {
+        "format": MANIFEST_FORMAT, "fsmc": __version__, "source": source,
+        "n": plant.n, "dt": dt, "precision": "float" if float32 else "double",
+        "force_loop": force_loop, "f_ref": fr.tolist(),
+        "controller": {f.name: getattr(controller, f.name) for f in dataclasses.fields(controller)
+                       if f.name != "function_map"},
+        "function_map": [list(r) for r in controller.function_map.matrix],
+        "gains": gains_dict(gains),
+        "files": {name: hashlib.sha256(t.encode()).hexdigest() for name, t in texts.items()},
+    }
+    with OutputDir(out_dir, FILES) as out:
+        for name, text in texts.items():
+            out.write_text(name, text)
+        out.write_json("export.json", manifest)
+        path = out.path
+    return Export(Path(path), FILES, plant, gains, controller, dt, force_loop, bool(float32), fr,
+                  source)
+
+
+__all__ = ["c_controller", "verify", "Export", "Verification", "FILES", "check_exportable"]

@@ -1,0 +1,269 @@
+"""The exported C controller against the simulator, sample by sample (fsmc.export).
+
+Every case exports a controller, compiles it with the system's C compiler (``-std=c99 -Wall
+-Wextra -pedantic``; the compiler must say nothing), replays 10,000 samples of a simulated run
+with a quantised position sensor through it and compares its forces with `Trajectory.force`:
+1e-12 of each axis's largest force in double, 1e-5 in float against a float32 simulation. The
+cases cover every estimator, both reaching laws, both saturations, both DOB discretisations,
+maps of n = 1, 2, 3 and 6 axes, and contact with the force loop fed by a force sensor and by
+the reaction-force observer (with a time-varying force reference); one case runs under the
+address and undefined-behaviour sanitizers, and one shows that the comparison fails when the
+code and the simulation differ by a relative 1e-9 in one gain.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+
+import jax
+import numpy as np
+import pytest
+
+import fsmc
+from fsmc import export
+from fsmc.app import cli
+
+N = 10_000  # samples of every replay
+TILTED = np.array([2.0e-6, 2.5e-6, 1.5e-6])  # m, surface under each leg of the paper machine
+
+
+def first(scenario: fsmc.Scenario, n: int = N) -> fsmc.Scenario:
+    """The first n samples of a scenario."""
+    cut = {k: np.asarray(getattr(scenario, k))[:n] for k in ("q_ref", "qd_ref", "qdd_ref", "f_dis", "f_ref")}
+    return scenario.replace(**cut)
+
+
+def press_release():
+    """Approach, press with a z force and two small torques, release and lift off (paper
+    machine, 10,000 samples): contact switches on and off, theta integrates and resets."""
+    dt, release = 1e-4, N // 2
+    t = np.arange(N) * dt
+    r = np.where(t < release * dt, np.minimum(1e-4 * t, 4e-6),
+                 np.maximum(4e-6 - 1e-4 * (t - release * dt), -1e-6))
+    legs = lambda x: np.repeat(x[:, None], 3, axis=1)
+    f_ref = np.zeros((N, 3))
+    f_ref[:release] = [12.0, 0.5, -0.3]
+    sc = fsmc.Scenario.from_arrays(dt, legs(r), legs(np.gradient(r, dt)), legs(0 * r),
+                                   np.zeros((N, 3)), f_ref=f_ref)
+    return sc, fsmc.Environment.create(position=TILTED, stiffness=1e6, damping=1e3)
+
+
+LIMIT = 6.0  # N: below the paper machine's peak force (about 12 N), so the limit acts
+FREE = [  # (machine, estimator, reaching, saturation, dob_discretisation, force limit)
+    ("paper", "dob_robot", "power", "hard", "sampled", None),
+    ("paper", "previous", "power", "smooth", "exact", LIMIT),
+    ("paper", "none", "linear", "hard", "exact", None),
+    ("paper", "dob_function", "linear", "hard", "exact", LIMIT),
+    ("single_axis", "dob_function", "power", "hard", "sampled", None),
+    ("gantry", "previous", "linear", "smooth", "exact", None),
+    ("stewart", "dob_robot", "linear", "smooth", "exact", None),
+    ("stewart", "dob_function", "linear", "hard", "sampled", None),
+]
+
+
+def _check(report, precision="double"):
+    assert report.warnings == "", report.warnings
+    assert report.samples == N and report.precision == precision
+    assert report.ok, str(report)
+    return report
+
+
+@pytest.mark.parametrize("machine, estimator, reaching, saturation, disc, limit", FREE,
+                         ids=["-".join(c[:5]) + ("-limited" if c[5] else "") for c in FREE])
+def test_free_motion_forces_equal_the_simulator(tmp_path, machine, estimator, reaching,
+                                                saturation, disc, limit):
+    m = fsmc.machines.get(machine)
+    if limit is not None:
+        m = m.replace(plant=m.plant.replace(force_limit=np.full(m.n, limit)))
+    assert float(m.plant.quantum) > 0  # a quantised sensor
+    ctrl = m.controller(estimator=estimator, reaching=reaching, saturation=saturation,
+                        dob_discretisation=disc)
+    gains = m.gains.replace(alpha=np.full(m.n, 0.4), rho=np.full(m.n, 80.0))
+    ex = export.c_controller(m, gains, ctrl, float(m.scenario.dt), tmp_path / "c")
+    report = _check(export.verify(ex, first(m.scenario), key=jax.random.key(1), timing=False))
+    assert report.max_rel_error <= 1e-12
+    # the forces moved: the comparison is not between zeros
+    forces = np.loadtxt(tmp_path / "c" / "forces.csv", delimiter=",", skiprows=1)[:, 1:]
+    assert np.all(np.max(np.abs(forces), axis=0) > 0)
+    if limit is not None:  # the limit acted: clipped to it, or close to it on the tanh
+        peak = np.max(np.abs(forces))
+        assert peak == limit if saturation == "hard" else 0.5 * limit < peak <= limit, peak
+
+
+CONTACT = [  # (estimator, force_sensor, saturation)
+    ("dob_function", "ideal", "smooth"),
+    ("dob_robot", "observer", "hard"),
+    ("dob_function", "observer", "smooth"),
+    ("previous", "ideal", "hard"),
+]
+
+
+@pytest.mark.parametrize("estimator, force_sensor, saturation", CONTACT,
+                         ids=["-".join(c) for c in CONTACT])
+def test_contact_with_the_force_loop_equals_the_simulator(tmp_path, estimator, force_sensor,
+                                                          saturation):
+    sc, env = press_release()
+    gains = fsmc.paper_gains(Gamma=[1e-5, 2e-5, 3e-5], K_f=[1.6e-4, 1e-4, 1.2e-4])
+    ctrl = fsmc.Controller(estimator=estimator, force_sensor=force_sensor, saturation=saturation,
+                           contact_threshold=2.0)
+    ex = export.c_controller(fsmc.paper_plant(), gains, ctrl, 1e-4, tmp_path / "c",
+                             force_loop=True, f_ref=[12.0, 0.5, -0.3])
+    sanitize = (estimator, force_sensor) == ("dob_function", "observer")
+    report = _check(export.verify(ex, sc, environment=env, sanitize=sanitize, timing=False))
+    assert report.sanitize == sanitize
+    if sanitize:
+        assert "-fsanitize=address,undefined" in report.compiler
+    # the run pressed the surface, released it and left it
+    rec = np.loadtxt(tmp_path / "c" / "trajectory.csv", delimiter=",", skiprows=1)
+    header = (tmp_path / "c" / "trajectory.csv").read_text().splitlines()[0].split(",")
+    f_meas = rec[:, [header.index(f"f_meas{i}") for i in (1, 2, 3)]]
+    total = f_meas.sum(axis=1)
+    assert total[: N // 2].max() > 5.0 and total[-500:].max() == 0.0
+
+
+@pytest.mark.parametrize("case", ["free", "contact-observer"])
+def test_float_code_equals_a_float32_simulation(tmp_path, case):
+    if case == "free":
+        m = fsmc.machines.get("paper")
+        with jax.enable_x64(False):
+            ex = export.c_controller(m, m.gains, m.controller(), 1e-4, tmp_path / "c", float32=True)
+        report = export.verify(ex, first(m.scenario), timing=False)
+    else:
+        sc, env = press_release()
+        gains = fsmc.paper_gains(Gamma=[1e-5, 2e-5, 3e-5], K_f=[1.6e-4, 1e-4, 1.2e-4])
+        ctrl = fsmc.Controller(estimator="dob_robot", force_sensor="observer", contact_threshold=2.0)
+        ex = export.c_controller(fsmc.paper_plant(), gains, ctrl, 1e-4, tmp_path / "c",
+                                 float32=True, f_ref=[12.0, 0.5, -0.3])
+        report = export.verify(ex, sc, environment=env, timing=False)
+    _check(report, "float")
+    assert report.max_rel_error <= 1e-5
+    src = (tmp_path / "c" / "fsmc_controller.c").read_text()
+    assert "double" not in src and "tanhf(" in src
+    assert re.search(r"\d\.?\d*e[+-]\d+f", src)  # float literals
+
+
+def test_a_gain_differing_by_1e_9_fails_the_comparison(tmp_path):
+    """The check can fail: the code keeps C, the simulation runs C (1 + 1e-9)."""
+    m = fsmc.machines.get("paper")
+    ex = export.c_controller(m, m.gains, m.controller(), 1e-4, tmp_path / "c")
+    other = dataclasses.replace(ex, gains=ex.gains.replace(C=np.asarray(ex.gains.C) * (1 + 1e-9)))
+    report = export.verify(other, first(m.scenario, 2000), timing=False)
+    assert not report.ok and report.max_rel_error > 1e-12, str(report)
+
+
+def test_the_code_says_what_produced_it_and_bakes_in_the_gains(tmp_path):
+    m = fsmc.machines.get("stewart")
+    gains = m.gains.replace(C=np.linspace(31.0, 36.0, 6))
+    ex = export.c_controller(m, gains, m.controller(estimator="dob_robot"), 1e-4, tmp_path / "c",
+                             source="study bench/six.toml")
+    h = (tmp_path / "c" / "fsmc_controller.h").read_text()
+    c = (tmp_path / "c" / "fsmc_controller.c").read_text()
+    assert "#define FSMC_N 6" in h and re.search(r"#define FSMC_DT 0\.0001\b", h)
+    assert f"fsmc {fsmc.__version__}" in c and "study bench/six.toml" in c
+    assert "static const double C[FSMC_N] = {31.0, 32.0, 33.0, 34.0, 35.0, 36.0}; /* [1/s]" in c
+    assert "malloc" not in c and re.findall(r"#include <(\w+)\.h>", c) == ["math"]
+    manifest = json.loads((tmp_path / "c" / "export.json").read_text())
+    assert manifest["n"] == 6 and manifest["gains"]["C"] == [31.0, 32.0, 33.0, 34.0, 35.0, 36.0]
+    assert ex.code_size()["fsmc_controller.c"] == len(c.encode())
+
+
+def test_what_cannot_be_exported_is_named(tmp_path):
+    m = fsmc.machines.get("paper")
+
+    def tilt(q):
+        return jax.numpy.stack([q.sum(), jax.numpy.sin(q[0] - q[1]), q[0] - q[2]])
+
+    bad = [
+        (m.controller().replace(function_map=fsmc.FunctionMap.nonlinear(tilt)), m.gains, 1e-4,
+         "nonlinear map given as a Python function (.*tilt)"),
+        (m.controller(ideal_sensor=True), m.gains, 1e-4, "ideal_sensor=True"),
+        (m.controller(), fsmc.batch_gains(m.gains, C=[10.0, 20.0]), 1e-4, "gains.C has shape"),
+        (m.controller(), m.gains, -1e-4, "dt must be a positive number"),
+        (m.controller(), fsmc.Gains.create(2), 1e-4, r"gains.C has shape \(2,\)"),
+    ]
+    for ctrl, gains, dt, msg in bad:
+        with pytest.raises(ValueError, match=msg):
+            export.c_controller(m.plant, gains, ctrl, dt, tmp_path / "never")
+    assert not (tmp_path / "never").exists()  # refused before anything is written
+    ex = export.c_controller(m, m.gains, m.controller(), 1e-4, tmp_path / "c")
+    sc, env = press_release()
+    with pytest.raises(ValueError, match="force_loop=True"):
+        export.verify(ex, sc, environment=env)
+    with pytest.raises(ValueError, match="dt"):
+        export.verify(ex, fsmc.paper_scenario(horizon=0.01, dt=2e-4))
+
+
+def test_the_command_exports_and_verifies_the_default_study(tmp_path, capsys):
+    out = tmp_path / "paper"
+    assert cli.main(["export", "--out", str(out), "--verify"]) == 0
+    text = capsys.readouterr().out
+    assert "verify: OK: 10000 samples x 3 axes (double)" in text, text
+    assert re.search(r"fsmc_step \d+ ns", text)
+    assert {p.name for p in out.iterdir()} >= set(export.FILES) | {"replay", "forces.csv",
+                                                                   "trajectory.csv"}
+
+
+def test_the_command_exports_a_tune_result_with_its_tuned_gains(tmp_path, capsys):
+    """A result.json records its system: the export rebuilds the study (here a contact study
+    with the observer) and takes the tuned gains."""
+    from fsmc.studies import study as fstudy
+
+    toml = tmp_path / "press.toml"
+    toml.write_text('[controller]\nestimator = "dob_robot"\nforce_sensor = "observer"\n'
+                    '[environment]\nposition = 1e-6\nstiffness = 1e5\ndamping = 0.0\n'
+                    '[scenario]\nhorizon = 0.3\nforce_reference = [0.3, 0.0, 0.0]\n'
+                    '[scenario.reference]\nkind = "min_jerk"\nstart = 0.0\nend = 2e-6\n'
+                    'duration = 0.1\n[gains]\nGamma = 1e-7\nK_f = 1e-4\n')
+    st = fstudy.load(toml)
+    tuned = {"C": [41.0, 42.0, 43.0], "K_f": [2e-4, 2e-4, 2e-4]}
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "result.json").write_text(json.dumps({
+        "study": "gone.toml", "settings": st.values, "system": st.tables,
+        "gains": {"paper": {}, "tuned": tuned}}))
+    toml.unlink()  # the result alone is enough
+    out = tmp_path / "c"
+    assert cli.main(["export", str(run), "--out", str(out), "--verify"]) == 0
+    text = capsys.readouterr().out
+    assert "verify: OK: 3000 samples x 3 axes (double)" in text, text
+    c = (out / "fsmc_controller.c").read_text()
+    assert "C[FSMC_N] = {41.0, 42.0, 43.0}" in c and "force loop on" in c
+    assert "F_REF0[FSMC_N] = {0.3, 0.0, 0.0}" in c
+
+
+def test_the_command_names_what_it_cannot_export(tmp_path, capsys):
+    from fsmc.studies.study import DEFAULT_STUDY
+
+    contact24 = DEFAULT_STUDY.parent / "bench" / "contact24.toml"
+    with pytest.raises(SystemExit) as err:
+        cli.main(["export", str(contact24), "--out", str(tmp_path / "c")])
+    assert err.value.code == 2
+    assert "ideal_sensor=True" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
+
+
+def test_the_float_tanh_is_the_float32_simulation_s_bit_for_bit(tmp_path):
+    """The float code's tanh (fsmc_tanhf) against jnp.tanh in float32, compiled and run."""
+    from fsmc.export.c_code import FAST_TANH
+    from fsmc.export.verification import find_compiler
+    import subprocess
+
+    x = np.concatenate([np.random.default_rng(0).uniform(-0.3, 0.3, 20_000),
+                        np.random.default_rng(1).uniform(-12.0, 12.0, 20_000),
+                        [0.0, 3.9e-4, 4e-4, -4e-4, 7.99881172180175781, 9.0]]).astype(np.float32)
+    with jax.enable_x64(False):
+        want = np.asarray(jax.jit(jax.numpy.tanh)(x))
+    (tmp_path / "x.txt").write_text("\n".join(repr(float(v)) for v in x) + "\n")
+    (tmp_path / "t.c").write_text("#include <math.h>\n#include <stdio.h>\n#include <stdlib.h>\n"
+                                  + FAST_TANH + "int main(void)\n{\n    char b[64];\n"
+                                  "    while (fgets(b, sizeof b, stdin)) printf(\"%.9g\\n\", "
+                                  "(double)fsmc_tanhf((float)strtod(b, NULL)));\n    return 0;\n}\n")
+    cc = find_compiler()
+    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-ffp-contract=off",
+                    "-o", str(tmp_path / "t"), str(tmp_path / "t.c"), "-lm"], check=True)
+    out = subprocess.run([str(tmp_path / "t")], input=(tmp_path / "x.txt").read_text(),
+                         capture_output=True, text=True, check=True).stdout
+    got = np.array([float(v) for v in out.split()], dtype=np.float32)
+    np.testing.assert_array_equal(got, want)
