@@ -195,9 +195,10 @@ def test_what_cannot_be_exported_is_named(tmp_path):
         export.verify(ex, fsmc.paper_scenario(horizon=0.01, dt=2e-4))
 
 
-def test_the_command_exports_and_verifies_the_default_study(tmp_path, capsys):
-    out = tmp_path / "paper"
-    assert cli.main(["export", "--out", str(out), "--verify"]) == 0
+def test_the_command_exports_and_verifies_the_default_study(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the default output folder, relative to the working directory
+    out = tmp_path / "results" / "export" / "paper"
+    assert cli.main(["export", "--verify"]) == 0
     text = capsys.readouterr().out
     assert "verify: OK: 10000 samples x 3 axes (double)" in text, text
     assert re.search(r"fsmc_step \d+ ns", text)

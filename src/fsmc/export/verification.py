@@ -156,7 +156,7 @@ def verify(export, scenario, *, key=None, environment=None, cc: str | None = Non
             raise RuntimeError(f"fsmc.export.verify: the C compiler failed ({' '.join(cmd)}):\n"
                                f"{built.stderr}")
         os.replace(folder / tmp, folder / "replay")
-        run = [str(folder / "replay"), "trajectory.csv", "forces.csv"]
+        run = [os.path.join(".", "replay"), "trajectory.csv", "forces.csv"]
         if not timing or sanitize:
             run.append("--no-timing")
         env = dict(os.environ, ASAN_OPTIONS="detect_leaks=1:abort_on_error=0",
