@@ -84,6 +84,11 @@ def test_free_motion_forces_equal_the_simulator(tmp_path, machine, estimator, re
     ex = export.c_controller(m, gains, ctrl, float(m.scenario.dt), tmp_path / "c")
     report = _check(export.verify(ex, first(m.scenario), key=jax.random.key(1), timing=False))
     assert report.max_rel_error <= 1e-12
+    with jax.enable_x64(False):  # float code against a float32 simulation
+        ex32 = export.c_controller(m, gains, ctrl, float(m.scenario.dt), tmp_path / "f", float32=True)
+    report32 = _check(export.verify(ex32, first(m.scenario), key=jax.random.key(1), timing=False),
+                      "float")
+    assert report32.max_rel_error <= 1e-5
     # the forces moved: the comparison is not between zeros
     forces = np.loadtxt(tmp_path / "c" / "forces.csv", delimiter=",", skiprows=1)[:, 1:]
     assert np.all(np.max(np.abs(forces), axis=0) > 0)
@@ -112,6 +117,9 @@ def test_contact_with_the_force_loop_equals_the_simulator(tmp_path, estimator, f
                              force_loop=True, f_ref=[12.0, 0.5, -0.3])
     sanitize = (estimator, force_sensor) == ("dob_function", "observer")
     report = _check(export.verify(ex, sc, environment=env, sanitize=sanitize, timing=False))
+    ex32 = export.c_controller(fsmc.paper_plant(), gains, ctrl, 1e-4, tmp_path / "f",
+                               force_loop=True, f_ref=[12.0, 0.5, -0.3], float32=True)
+    assert _check(export.verify(ex32, sc, environment=env, timing=False), "float").ok
     assert report.sanitize == sanitize
     if sanitize:
         assert "-fsanitize=address,undefined" in report.compiler
@@ -123,25 +131,15 @@ def test_contact_with_the_force_loop_equals_the_simulator(tmp_path, estimator, f
     assert total[: N // 2].max() > 5.0 and total[-500:].max() == 0.0
 
 
-@pytest.mark.parametrize("case", ["free", "contact-observer"])
-def test_float_code_equals_a_float32_simulation(tmp_path, case):
-    if case == "free":
-        m = fsmc.machines.get("paper")
-        with jax.enable_x64(False):
-            ex = export.c_controller(m, m.gains, m.controller(), 1e-4, tmp_path / "c", float32=True)
-        report = export.verify(ex, first(m.scenario), timing=False)
-    else:
-        sc, env = press_release()
-        gains = fsmc.paper_gains(Gamma=[1e-5, 2e-5, 3e-5], K_f=[1.6e-4, 1e-4, 1.2e-4])
-        ctrl = fsmc.Controller(estimator="dob_robot", force_sensor="observer", contact_threshold=2.0)
-        ex = export.c_controller(fsmc.paper_plant(), gains, ctrl, 1e-4, tmp_path / "c",
-                                 float32=True, f_ref=[12.0, 0.5, -0.3])
-        report = export.verify(ex, sc, environment=env, timing=False)
-    _check(report, "float")
-    assert report.max_rel_error <= 1e-5
+def test_the_float_code_is_float_throughout(tmp_path):
+    m = fsmc.machines.get("paper")
+    ctrl = m.controller(estimator="dob_robot", force_sensor="observer")
+    ex = export.c_controller(m, m.gains, ctrl, 1e-4, tmp_path / "c", float32=True)
     src = (tmp_path / "c" / "fsmc_controller.c").read_text()
-    assert "double" not in src and "tanhf(" in src
+    assert "double" not in src and "fsmc_tanhf(" in src and "fmaf(" in src
     assert re.search(r"\d\.?\d*e[+-]\d+f", src)  # float literals
+    assert "float q_meas[FSMC_N]" in (tmp_path / "c" / "fsmc_controller.h").read_text()
+    assert ex.float32
 
 
 def test_a_gain_differing_by_1e_9_fails_the_comparison(tmp_path):

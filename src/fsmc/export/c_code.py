@@ -113,20 +113,29 @@ class _Writer:
         its order (`fsmc.model.function_map.matvec_rows`: unit coefficients as additions,
         zeros left out)."""
         rows = []
+        fused = self.k.float32  # float: the products fused into the sums as the simulator does
         for row in matrix:
-            acc = None
+            acc = product = None  # product: (c, x) while acc is one bare product
             for j, c in enumerate(row):
                 if c == 0.0:
                     continue
                 e = f"{x}[{j}]"
                 if acc is None:
                     acc = e if c == 1.0 else (f"(-{e})" if c == -1.0 else f"{self.lit(c)} * {e}")
+                    product = (self.lit(c), e) if c not in (1.0, -1.0) else None
+                    continue
+                if fused and product is not None:
+                    rest = e if c == 1.0 else (f"-{e}" if c == -1.0 else f"{self.lit(c)} * {e}")
+                    acc = f"fmaf({product[0]}, {product[1]}, {rest})"
+                elif fused and c not in (1.0, -1.0):
+                    acc = f"fmaf({self.lit(c)}, {e}, {acc})"
                 elif c == 1.0:
                     acc = f"{acc} + {e}"
                 elif c == -1.0:
                     acc = f"{acc} - {e}"
                 else:
                     acc = f"{acc} + {self.lit(c)} * {e}"
+                product = None
             rows.append(acc)
         return rows
 
@@ -193,6 +202,40 @@ def constants(plant: Plant, gains: Gains, controller: Controller, dt: float, *,
         dt_value = float(np.asarray(dt_a))
     return Constants(n, dt_value, fm.matrix, fm.inverse_matrix, controller, force_loop, float32,
                      values)
+
+
+# float: where the float32 simulation (XLA:CPU on a host with FMA, LLVM contracting a product
+# into the sum or difference that uses it) computes a fused multiply-add, the float code does
+# too (fmaf). An open-loop replay integrates every rounding difference (the DOB's z and eq. 8's
+# previous control are integrators inside the controller), so this is what keeps the float
+# code to the float32 simulation: without the fused forms eq. 8 drifts to 2e-5 of the force in
+# 10,000 samples, with them 1e-9 (the DOBs: 1e-5 and 1e-6). On a target without hardware FMA,
+# fmaf is a slower library call; the double code uses none.
+FUSED = {
+    "A_V[i] * s->qd_meas[i] + (1.0e+00f - A_V[i]) * (q_meas[i] - s->q_prev[i]) / FSMC_DT":
+        "fmaf(A_V[i], s->qd_meas[i], (1.0e+00f - A_V[i]) * (q_meas[i] - s->q_prev[i]) / FSMC_DT)",
+    "s->z[i] - OBS_L[i] * phid[i]": "fmaf(-OBS_L[i], phid[i], s->z[i])",
+    "s->theta[i] + FSMC_DT * K_F[i] * (s->f_ref[i] - f_phi[i])":
+        "fmaf(FSMC_DT * K_F[i], s->f_ref[i] - f_phi[i], s->theta[i])",
+    "C[i] * e[i] + Q[i] * ed[i]": "fmaf(C[i], e[i], Q[i] * ed[i])",
+    "sigma[i] - s->theta[i] + GAMMA[i] * f_phi[i]": "fmaf(GAMMA[i], f_phi[i], sigma[i] - s->theta[i])",
+    "sigma[i] * sigma[i] + EPS2[i]": "fmaf(sigma[i], sigma[i], EPS2[i])",
+    "(C[i] * ed[i] + psi[i])": "fmaf(C[i], ed[i], psi[i])",
+    "OBS_A[i] * s->z[i] + OBS_B[i] * (x[i] + OBS_L[i] * phid[i])":
+        "fmaf(OBS_A[i], s->z[i], OBS_B[i] * fmaf(OBS_L[i], phid[i], x[i]))",
+    "OBS_A[i] * s->z[i] + OBS_B[i] * (force[i] + mom[i])":
+        "fmaf(OBS_A[i], s->z[i], OBS_B[i] * (force[i] + mom[i]))",
+    "OBS_A[i] * s->z_load[i] + OBS_B[i] * x[i]": "fmaf(OBS_A[i], s->z_load[i], OBS_B[i] * x[i])",
+    "OBS_A[i] * s->z_load[i] + OBS_B[i] * t[i]": "fmaf(OBS_A[i], s->z_load[i], OBS_B[i] * t[i])",
+    "GRAVITY_LOAD[i] + VISCOUS[i] * qd[i] + COULOMB[i] * fsmc_tanhf(qd[i] / V_S)":
+        "fmaf(COULOMB[i], fsmc_tanhf(qd[i] / V_S), fmaf(VISCOUS[i], qd[i], GRAVITY_LOAD[i]))",
+}
+
+
+def _fused(line: str) -> str:
+    for plain, fused in FUSED.items():
+        line = line.replace(plain, fused)
+    return line
 
 
 def _array_decl(w: _Writer, name: str, value, unit: str, what: str) -> str:
@@ -372,7 +415,9 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
     a("        sigma[i] = C[i] * e[i] + Q[i] * ed[i];")
     if k.force_loop:
         a("        sigma[i] = sigma[i] - s->theta[i] + GAMMA[i] * f_phi[i];")
-    if c.reaching == "linear":
+    if est == "previous" and k.float32:
+        pass  # eq. 8 fuses the reaching law into its increment below
+    elif c.reaching == "linear":
         a("        psi[i] = D[i] * sigma[i];")
     else:
         a(f"        psi[i] = RHO[i] * {fn('pow')}(sigma[i] * sigma[i] + EPS2[i], EXPO[i]) * sigma[i];")
@@ -388,7 +433,13 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
         a("    for (i = 0; i < FSMC_N; ++i) t[i] = s->force_prev[i] / MASS_NOMINAL[i];")
         a("    map_to_function(t, x);")
         a("    for (i = 0; i < FSMC_N; ++i)")
-        a("        u[i] = x[i] - ((sigma[i] - (s->k == 0 ? sigma[i] : s->sigma_prev[i])) / FSMC_DT + psi[i]) / Q[i];")
+        step = "(sigma[i] - (s->k == 0 ? sigma[i] : s->sigma_prev[i])) / FSMC_DT"
+        if k.float32:  # the simulator fuses psi's last product into this sum
+            gain = "D[i]" if c.reaching == "linear" else \
+                "RHO[i] * powf(fmaf(sigma[i], sigma[i], EPS2[i]), EXPO[i])"
+            a(f"        u[i] = x[i] - fmaf({gain}, sigma[i], {step}) / Q[i];")
+        else:
+            a(f"        u[i] = x[i] - ({step} + psi[i]) / Q[i];")
     else:
         a("    for (i = 0; i < FSMC_N; ++i) u[i] = phidd_des[i];")
     a("")
@@ -431,6 +482,8 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
     a("    }")
     a("    s->k += 1;")
 
+    if k.float32:
+        L[:] = [_fused(line) for line in L]
     arrays = ("qd", "phid", "t", "u", "x", "phi", "phi_ref", "phid_ref", "phidd_ref", "e", "ed",
               "sigma", "psi", "phidd_des", "d_phi", "mom", "d_axes", "f_m", "f_phi")
     text = "\n".join(L)
