@@ -70,11 +70,21 @@ def _unbatched(record, what: str, n: int) -> None:
             raise ValueError(f"fsmc.export: {what}.{name} must be finite, got {v.tolist()}")
 
 
+# The Controller fields the generated code implements; a field added to the controller later
+# (and not taught to the generator) is refused by name unless it keeps its default.
+EXPORTED_FIELDS = ("estimator", "reaching", "saturation", "ideal_sensor", "smoothing",
+                   "function_map", "force_sensor", "contact_threshold", "dob_discretisation")
+
+
 def check_exportable(plant: Plant, gains: Gains, controller: Controller, dt) -> float:
     """`ValueError` naming what cannot be exported; returns dt as a float."""
     if not isinstance(controller, Controller):
         raise ValueError(f"fsmc.export: controller must be a fsmc.Controller, got "
                          f"{type(controller).__name__}")
+    for f in dataclasses.fields(controller):
+        if f.name not in EXPORTED_FIELDS and getattr(controller, f.name) != f.default:
+            raise ValueError(f"fsmc.export: Controller.{f.name}={getattr(controller, f.name)!r} "
+                             "is not written as C yet; export a controller with its default")
     fm = controller.function_map
     if not fm.is_linear:
         name = getattr(fm.phi_fn, "__qualname__", None) or repr(fm.phi_fn)
