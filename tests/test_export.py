@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import shutil
 
 import jax
 import numpy as np
@@ -26,6 +27,8 @@ from fsmc import export
 from fsmc.app import cli
 
 N = 10_000  # samples of every replay
+needs_cc = pytest.mark.skipif(not any(shutil.which(c) for c in ("cc", "gcc", "clang")),
+                              reason="no C compiler on this machine")
 TILTED = np.array([2.0e-6, 2.5e-6, 1.5e-6])  # m, surface under each leg of the paper machine
 
 
@@ -70,6 +73,7 @@ def _check(report, precision="double"):
     return report
 
 
+@needs_cc
 @pytest.mark.parametrize("machine, estimator, reaching, saturation, disc, limit", FREE,
                          ids=["-".join(c[:5]) + ("-limited" if c[5] else "") for c in FREE])
 def test_free_motion_forces_equal_the_simulator(tmp_path, machine, estimator, reaching,
@@ -105,6 +109,7 @@ CONTACT = [  # (estimator, force_sensor, saturation)
 ]
 
 
+@needs_cc
 @pytest.mark.parametrize("estimator, force_sensor, saturation", CONTACT,
                          ids=["-".join(c) for c in CONTACT])
 def test_contact_with_the_force_loop_equals_the_simulator(tmp_path, estimator, force_sensor,
@@ -142,13 +147,25 @@ def test_the_float_code_is_float_throughout(tmp_path):
     assert ex.float32
 
 
+@needs_cc
 def test_a_gain_differing_by_1e_9_fails_the_comparison(tmp_path):
     """The check can fail: the code keeps C, the simulation runs C (1 + 1e-9)."""
     m = fsmc.machines.get("paper")
-    ex = export.c_controller(m, m.gains, m.controller(), 1e-4, tmp_path / "c")
+    # a source naming a comment terminator cannot break the C (the code still compiles)
+    ex = export.c_controller(m, m.gains, m.controller(), 1e-4, tmp_path / "c",
+                             source="study */ evil\n.toml")
+    assert export.verify(ex, first(m.scenario), timing=False).ok
     other = dataclasses.replace(ex, gains=ex.gains.replace(C=np.asarray(ex.gains.C) * (1 + 1e-9)))
-    report = export.verify(other, first(m.scenario, 2000), timing=False)
+    with pytest.raises(ValueError, match="is not what this export wrote"):
+        export.verify(other, first(m.scenario), timing=False)  # the folder holds ex's code
+    (tmp_path / "c" / "fsmc_controller.c").write_text(ex.texts()["fsmc_controller.c"])
+    # the code of ex against a simulation of other: the comparison fails
+    object.__setattr__(other, "texts", ex.texts)  # skip the folder check: compare anyway
+    report = export.verify(other, first(m.scenario), timing=False)
     assert not report.ok and report.max_rel_error > 1e-12, str(report)
+    (tmp_path / "c" / "fsmc_controller.c").write_text("/* edited */\n")
+    with pytest.raises(ValueError, match="fsmc_controller.c is not what this export wrote"):
+        export.verify(ex, first(m.scenario), timing=False)
 
 
 def test_the_code_says_what_produced_it_and_bakes_in_the_gains(tmp_path):
@@ -179,6 +196,9 @@ def test_what_cannot_be_exported_is_named(tmp_path):
         (m.controller(ideal_sensor=True), m.gains, 1e-4, "ideal_sensor=True"),
         (m.controller(), fsmc.batch_gains(m.gains, C=[10.0, 20.0]), 1e-4, "gains.C has shape"),
         (m.controller(), m.gains, -1e-4, "dt must be a positive number"),
+        (m.controller(), m.gains, "1e-4", "dt must be a number of seconds"),
+        (m.controller(), m.gains.replace(Q=np.zeros(3)), 1e-4, r"gains.Q must be finite and positive"),
+        (m.controller(), m.gains.replace(alpha=np.full(3, 1.5)), 1e-4, r"gains.alpha must be finite and in \[0, 1\)"),
         (m.controller(), fsmc.Gains.create(2), 1e-4, r"gains.C has shape \(2,\)"),
     ]
     for ctrl, gains, dt, msg in bad:
@@ -202,6 +222,7 @@ def test_what_cannot_be_exported_is_named(tmp_path):
         export.verify(ex, fsmc.paper_scenario(horizon=0.01, dt=2e-4))
 
 
+@needs_cc
 def test_the_command_exports_and_verifies_the_default_study(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)  # the default output folder, relative to the working directory
     out = tmp_path / "results" / "export" / "paper"
@@ -213,6 +234,7 @@ def test_the_command_exports_and_verifies_the_default_study(tmp_path, capsys, mo
                                                                    "trajectory.csv"}
 
 
+@needs_cc
 def test_the_command_exports_a_tune_result_with_its_tuned_gains(tmp_path, capsys):
     """A result.json records its system: the export rebuilds the study (here a contact study
     with the observer) and takes the tuned gains."""
@@ -252,6 +274,7 @@ def test_the_command_names_what_it_cannot_export(tmp_path, capsys):
     assert not (tmp_path / "c").exists()
 
 
+@needs_cc
 def test_the_float_tanh_is_the_float32_simulation_s_bit_for_bit(tmp_path):
     """The float code's tanh (fsmc_tanhf) against jnp.tanh in float32, compiled and run."""
     from fsmc.export.c_code import FAST_TANH
@@ -269,9 +292,25 @@ def test_the_float_tanh_is_the_float32_simulation_s_bit_for_bit(tmp_path):
                                   "    while (fgets(b, sizeof b, stdin)) printf(\"%.9g\\n\", "
                                   "(double)fsmc_tanhf((float)strtod(b, NULL)));\n    return 0;\n}\n")
     cc = find_compiler()
-    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-ffp-contract=off",
+    subprocess.run([*cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-ffp-contract=off",
                     "-o", str(tmp_path / "t"), str(tmp_path / "t.c"), "-lm"], check=True)
     out = subprocess.run([str(tmp_path / "t")], input=(tmp_path / "x.txt").read_text(),
                          capture_output=True, text=True, check=True).stdout
     got = np.array([float(v) for v in out.split()], dtype=np.float32)
     np.testing.assert_array_equal(got, want)
+
+
+@needs_cc
+def test_a_machine_built_at_jax_default_precision_exports_its_decimal_dt(tmp_path):
+    """JAX's default float32 holds 1e-4 s as 9.9999997e-05: the double export reads it as 1e-4
+    (the shortest decimal float32 rounds to it), warns that the plant's values are float32 ones,
+    and verifies against the same scenario."""
+    with jax.enable_x64(False):
+        m = fsmc.machines.get("paper")
+        sc = first(m.scenario)
+    assert np.asarray(m.scenario.dt).dtype == np.float32
+    with pytest.warns(UserWarning, match="float32 values"):
+        ex = export.c_controller(m, None, None, None, tmp_path / "c")
+    assert ex.dt == 1e-4
+    assert "#define FSMC_DT 0.0001 " in (tmp_path / "c" / "fsmc_controller.h").read_text()
+    assert export.verify(ex, sc, timing=False).ok

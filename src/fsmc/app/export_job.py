@@ -9,6 +9,7 @@ through it (`fsmc.export.verify`), printing the force error, the code size and t
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 DEFAULT_OUT = "results/export"
@@ -107,10 +108,8 @@ def run(args) -> int:
         try:
             report = export.verify(ex, scenario, key=jax.random.key(seed), environment=env,
                                    cc=args.cc, sanitize=args.sanitize)
-        except ValueError as err:
-            args.parser.error(str(err))
-        except RuntimeError as err:
-            print(f"fsmc export: {err}")
+        except (ValueError, RuntimeError) as err:  # no compiler, a failed build or replay
+            print(f"fsmc export: the code is written but not verified: {err}", file=sys.stderr)
             return 1
     print(f"verify: {report}")
     return 0 if report.ok else 1

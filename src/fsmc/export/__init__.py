@@ -11,7 +11,7 @@ Example:
     >>> m = fsmc.machines.get("paper")
     >>> ex = fsmc.export.c_controller(m, m.gains, m.controller(), 1e-4, "controller")
     >>> report = fsmc.export.verify(ex, fsmc.paper_scenario(horizon=1.0))
-    >>> report.max_rel_error            # about 1e-16: the simulator's forces in C
+    >>> report.max_rel_error            # about 2e-15: the simulator's forces in C
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ import numpy as np
 
 from fsmc._version import __version__
 from fsmc.export import c_code, harness
+from fsmc.export.files import render
 from fsmc.export.verification import Verification, verify
 from fsmc.model.controller import Controller
 from fsmc.model.gains import Gains
@@ -54,20 +55,56 @@ class Export:
     def n(self) -> int:
         return self.plant.n
 
+    def texts(self) -> dict[str, str]:
+        """What the export wrote (`fsmc.export.files.render` of its fields)."""
+        return render(self.plant, self.gains, self.controller, self.dt,
+                      force_loop=self.force_loop, f_ref=self.f_ref, float32=self.float32,
+                      source=self.source)
+
     def code_size(self) -> dict[str, int]:
         """Bytes of the controller's header and source."""
         return {f: (self.out_dir / f).stat().st_size for f in (c_code.HEADER, c_code.SOURCE)}
 
 
 def _unbatched(record, what: str, n: int) -> None:
+    """One record of n axes whose every value keeps its rule (`fsmc._pytree.RULES`)."""
+    from fsmc._pytree import RULES
+
     for name, sp in type(record).specs().items():
         v = np.asarray(getattr(record, name))
         want = (n,) if sp.per_axis else ()
         if v.shape != want:
             raise ValueError(f"fsmc.export: {what}.{name} has shape {v.shape}; the exported "
                              f"controller takes one {what} of {n} axes (shape {want})")
-        if not np.all(np.isfinite(v)):
-            raise ValueError(f"fsmc.export: {what}.{name} must be finite, got {v.tolist()}")
+        rule, says = RULES[sp.rule]
+        if not np.all(np.isfinite(v)) or not np.all(np.asarray(rule(v))):
+            raise ValueError(f"fsmc.export: {what}.{name} must be finite and {says}, got "
+                             f"{v.tolist()}")
+
+
+def _is_float32(record) -> bool:
+    return any(np.asarray(getattr(record, f)).dtype == np.float32 for f in type(record).specs())
+
+
+def _seconds(dt, float32: bool) -> float:
+    """dt as a Python float; a float32 value in a double export is read as the shortest
+    decimal that float32 rounds to it (a machine built at JAX's default precision holds
+    1e-4 s as 9.9999997e-05)."""
+    if isinstance(dt, (bool, np.bool_)) or isinstance(dt, str):
+        raise ValueError(f"fsmc.export: dt must be a number of seconds, got {dt!r}")
+    try:
+        a = np.asarray(dt)
+    except Exception:  # noqa: BLE001  (anything that is not array-like)
+        raise ValueError(f"fsmc.export: dt must be a number of seconds, got {dt!r}") from None
+    if a.ndim != 0 or a.dtype.kind not in "iuf":
+        raise ValueError(f"fsmc.export: dt must be a real number of seconds, got {dt!r}")
+    if a.dtype == np.float32 and not float32:
+        value = float(np.format_float_positional(np.float32(a), unique=True, trim="-"))
+    else:
+        value = float(a)
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"fsmc.export: dt must be a positive number of seconds, got {dt!r}")
+    return value
 
 
 # The Controller fields the generated code implements; a field added to the controller later
@@ -76,7 +113,8 @@ EXPORTED_FIELDS = ("estimator", "reaching", "saturation", "ideal_sensor", "smoot
                    "function_map", "force_sensor", "contact_threshold", "dob_discretisation")
 
 
-def check_exportable(plant: Plant, gains: Gains, controller: Controller, dt) -> float:
+def check_exportable(plant: Plant, gains: Gains, controller: Controller, dt,
+                     float32: bool = False) -> float:
     """`ValueError` naming what cannot be exported; returns dt as a float."""
     if not isinstance(controller, Controller):
         raise ValueError(f"fsmc.export: controller must be a fsmc.Controller, got "
@@ -105,13 +143,7 @@ def check_exportable(plant: Plant, gains: Gains, controller: Controller, dt) -> 
     fm.check_size(n, "the plant")
     _unbatched(plant, "plant", n)
     _unbatched(gains, "gains", n)
-    if isinstance(dt, bool) or not isinstance(dt, (int, float, np.floating, np.integer)) \
-            and np.ndim(dt) != 0:
-        raise ValueError(f"fsmc.export: dt must be a number of seconds, got {dt!r}")
-    dt = float(np.asarray(dt))
-    if not (math.isfinite(dt) and dt > 0):
-        raise ValueError(f"fsmc.export: dt must be a positive number of seconds, got {dt!r}")
-    return dt
+    return _seconds(dt, float32)
 
 
 def c_controller(machine_or_plant, gains: Gains | None = None, controller: Controller | None = None,
@@ -140,7 +172,7 @@ def c_controller(machine_or_plant, gains: Gains | None = None, controller: Contr
         plant = m.plant
         gains = m.gains if gains is None else gains
         controller = m.controller() if controller is None else controller
-        dt = float(np.asarray(m.scenario.dt)) if dt is None else dt
+        dt = np.asarray(m.scenario.dt) if dt is None else dt
         source = source or f"machine {m.name!r}"
     else:
         plant = machine_or_plant
@@ -148,23 +180,31 @@ def c_controller(machine_or_plant, gains: Gains | None = None, controller: Contr
         if gains is None or dt is None:
             raise ValueError("fsmc.export.c_controller: give gains and dt with a plant (a "
                              "fsmc.Machine supplies its own)")
-    dt = check_exportable(plant, gains, controller, dt)
-    if not isinstance(force_loop, bool):
-        raise ValueError(f"fsmc.export: force_loop must be a bool, got {force_loop!r}")
+    for name, flag in (("force_loop", force_loop), ("float32", float32)):
+        if not isinstance(flag, (bool, np.bool_)):
+            raise ValueError(f"fsmc.export: {name} must be True or False, got {flag!r}")
+    force_loop, float32 = bool(force_loop), bool(float32)
+    dt = check_exportable(plant, gains, controller, dt, float32)
+    if not float32 and (_is_float32(plant) or _is_float32(gains)):
+        import warnings
+
+        warnings.warn("fsmc.export: the plant or the gains hold float32 values (JAX's default "
+                      "precision); the double code bakes them in as they are. Enable "
+                      "jax.config.update('jax_enable_x64', True) before building them for "
+                      "their float64 values", UserWarning, stacklevel=2)
+    if not isinstance(source, str):
+        raise ValueError(f"fsmc.export: source must be a string, got {type(source).__name__}")
     force_loop = force_loop or controller.force_sensor == "observer"
-    fr = np.asarray(f_ref, dtype=float)
+    try:
+        fr = np.asarray(f_ref, dtype=float)
+    except (TypeError, ValueError):
+        fr = np.asarray(np.nan)
     if fr.shape not in ((), (plant.n,)) or not np.all(np.isfinite(fr)):
         raise ValueError(f"fsmc.export: f_ref must be a finite number or {plant.n} numbers [N], "
                          f"got {f_ref!r}")
     fr = np.broadcast_to(fr, (plant.n,)).copy()
-    k = c_code.constants(plant, gains, controller, dt, force_loop=force_loop, f_ref=fr,
-                         float32=bool(float32))
-    texts = {
-        c_code.HEADER: c_code.header_text(k, gains, source),
-        c_code.SOURCE: c_code.source_text(k, gains, source),
-        harness.REPLAY: harness.replay_text(k),
-        harness.MAKEFILE: harness.makefile_text(),
-    }
+    texts = render(plant, gains, controller, dt, force_loop=force_loop, f_ref=fr,
+                   float32=float32, source=source)
     from fsmc.tuning.result import gains_dict
 
     manifest = {
@@ -182,8 +222,7 @@ def c_controller(machine_or_plant, gains: Gains | None = None, controller: Contr
             out.write_text(name, text)
         out.write_json("export.json", manifest)
         path = out.path
-    return Export(Path(path), FILES, plant, gains, controller, dt, force_loop, bool(float32), fr,
-                  source)
+    return Export(Path(path), FILES, plant, gains, controller, dt, force_loop, float32, fr, source)
 
 
 __all__ = ["c_controller", "verify", "Export", "Verification", "FILES", "check_exportable"]

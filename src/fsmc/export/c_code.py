@@ -309,7 +309,7 @@ def header_text(k: Constants, gains: Gains, source: str) -> str:
 
 typedef struct {{
 {fields}
-    unsigned long k; /* samples done */
+    int started; /* 0 until the first fsmc_step after fsmc_init */
 }} fsmc_state;
 
 {init};
@@ -351,7 +351,7 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
     if est == "dob_function":
         init += ["    {", f"        {R} phid0[FSMC_N];", "        map_to_function(qd0, phid0);",
                  "        for (i = 0; i < FSMC_N; ++i) s->z[i] = OBS_L[i] * phid0[i];", "    }"]
-    init.append("    s->k = 0;")
+    init.append("    s->started = 0;")
 
     L = []  # fsmc_step body (its arrays are declared below, those it uses)
     a = L.append
@@ -364,7 +364,7 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
     a("")
     a("    /* the velocity estimate: filtered backward difference of the measured positions */")
     a("    for (i = 0; i < FSMC_N; ++i)")
-    a(f"        qd[i] = s->k == 0 ? s->qd_meas[i]")
+    a(f"        qd[i] = !s->started ? s->qd_meas[i]")
     a(f"                : A_V[i] * s->qd_meas[i] + ({one} - A_V[i]) * (q_meas[i] - s->q_prev[i]) / FSMC_DT;")
     a("    map_to_function(qd, phid);")
     a("")
@@ -433,7 +433,7 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
         a("    for (i = 0; i < FSMC_N; ++i) t[i] = s->force_prev[i] / MASS_NOMINAL[i];")
         a("    map_to_function(t, x);")
         a("    for (i = 0; i < FSMC_N; ++i)")
-        step = "(sigma[i] - (s->k == 0 ? sigma[i] : s->sigma_prev[i])) / FSMC_DT"
+        step = "(sigma[i] - (!s->started ? sigma[i] : s->sigma_prev[i])) / FSMC_DT"
         if k.float32:  # the simulator fuses psi's last product into this sum
             gain = "D[i]" if c.reaching == "linear" else \
                 "RHO[i] * powf(fmaf(sigma[i], sigma[i], EPS2[i]), EXPO[i])"
@@ -480,7 +480,7 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
     a("        s->q_prev[i] = q_meas[i];")
     a("        s->qd_meas[i] = qd[i];")
     a("    }")
-    a("    s->k += 1;")
+    a("    s->started = 1;")
 
     if k.float32:
         L[:] = [_fused(line) for line in L]

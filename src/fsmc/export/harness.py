@@ -38,7 +38,8 @@ def makefile_text() -> str:
 #   make check      replay trajectory.csv (written by fsmc export --verify) into forces.csv
 # The controller alone: compile {SOURCE} with {HEADER} into your firmware; it needs only
 # <math.h> (link -lm). -ffp-contract=off keeps the simulator's rounding (no fused
-# multiply-adds), which is what makes the forces equal to the last digits. The float code's
+# multiply-adds on its own); the float code fuses explicitly where the float32 simulation
+# does, which keeps it to the simulation's last digits. The float code's
 # explicit fmaf calls are one instruction where the target has FMA (x86: add -mfma, measured
 # 944 -> 248 ns per six-axis step here, the same forces bit for bit).
 CC ?= cc
@@ -60,6 +61,7 @@ clean:
 
 def replay_text(k: Constants) -> str:
     real = "float" if k.float32 else "double"
+    limit, limit_says = ("FLT_MAX", " in float") if k.float32 else ("DBL_MAX", "")
     digits = 9 if k.float32 else 17
     signals = ", ".join(f'"{p}"' for p in SIGNAL_ORDER)
     required = ", ".join("1" if COLUMNS[p][1] else "0" for p in SIGNAL_ORDER)
@@ -77,6 +79,9 @@ def replay_text(k: Constants) -> str:
 {docs}
  * OUT.csv: t (the input's t column, else the sample index times FSMC_DT), F1..F{k.n} [N].
  */
+#include <errno.h>
+#include <float.h>
+#include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -85,6 +90,8 @@ def replay_text(k: Constants) -> str:
 #include "{HEADER}"
 
 #define N_SIGNALS {len(SIGNAL_ORDER)}
+#define LIMIT {limit} /* the largest magnitude the controller's type holds */
+#define LIMIT_SAYS "{limit_says}"
 #define MAX_LINE 1048576
 #define MAX_COLUMNS 4096
 
@@ -169,21 +176,35 @@ int main(int argc, char **argv)
     }}
     {{
         static char header[MAX_LINE];
-        memcpy(header, line, sizeof header);
+        char *start = line;
+        int other;
+        if ((unsigned char)start[0] == 0xEF && (unsigned char)start[1] == 0xBB && (unsigned char)start[2] == 0xBF)
+            start += 3; /* a UTF-8 byte order mark */
+        memcpy(header, start, strlen(start) + 1);
         count = split(header, names);
+        for (c = 0; c < count; ++c)
+            for (other = c + 1; other < count; ++other)
+                if (strcmp(names[c], names[other]) == 0) {{
+                    fprintf(stderr, "replay: %s names column %s twice\\n", argv[1], names[c]);
+                    return 2;
+                }}
     }}
     t_col = -1;
     for (c = 0; c < count; ++c)
         if (strcmp(names[c], "t") == 0) t_col = c;
-    for (c = 0; c < N_SIGNALS; ++c)
+    for (c = 0; c < N_SIGNALS; ++c) {{
+        int present = 0;
         for (i = 0; i < FSMC_N; ++i) {{
             col[c][i] = find(count, SIGNALS[c], i + 1);
-            if (col[c][i] < 0 && (REQUIRED[c] || (i > 0 && col[c][0] >= 0))) {{
+            present |= col[c][i] >= 0;
+        }}
+        for (i = 0; i < FSMC_N; ++i)
+            if (col[c][i] < 0 && (REQUIRED[c] || present)) {{
                 fprintf(stderr, "replay: %s has no column %s%d (the controller has %d axes)\\n",
                         argv[1], SIGNALS[c], i + 1, FSMC_N);
                 return 2;
             }}
-        }}
+    }}
 
     while (read_line(in, &lineno)) {{
         char *fields[MAX_COLUMNS];
@@ -194,10 +215,11 @@ int main(int argc, char **argv)
         }}
         for (c = 0; c < count; ++c) {{
             char *end;
+            errno = 0;
             values[c] = strtod(fields[c], &end);
-            if (end == fields[c] || *end != '\\0') {{
-                fprintf(stderr, "replay: %s line %lu column %s: '%s' is not a number\\n",
-                        argv[1], lineno, names[c], fields[c]);
+            if (end == fields[c] || *end != '\\0' || !(fabs(values[c]) <= LIMIT)) {{
+                fprintf(stderr, "replay: %s line %lu column %s: '%s' is not a finite number%s\\n",
+                        argv[1], lineno, names[c], fields[c], LIMIT_SAYS);
                 return 2;
             }}
         }}
@@ -258,6 +280,12 @@ int main(int argc, char **argv)
         unsigned long calls = 0;
         clock_t start = clock(), now = start;
         double seconds;
+        if (start == (clock_t)-1) {{
+            fprintf(stderr, "fsmc_step: not timed (no processor clock)\\n");
+            free(data);
+            free(times);
+            return 0;
+        }}
         do {{
             fsmc_init(&s, q0, qd0);
             for (r = 0; r < rows; ++r) {{

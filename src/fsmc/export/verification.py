@@ -15,6 +15,7 @@ import dataclasses
 import os
 import re
 import secrets
+import shlex
 import shutil
 import subprocess
 
@@ -62,17 +63,22 @@ class Verification:
         return dataclasses.asdict(self)
 
 
-def find_compiler(cc: str | None = None) -> str:
-    """The C compiler: ``cc``, else $CC, else the first of cc, gcc, clang on the PATH."""
-    for name in ([cc] if cc else []) + ([os.environ["CC"]] if os.environ.get("CC") else []) + [
-            "cc", "gcc", "clang"]:
-        path = shutil.which(name)
-        if path:
-            return path
-        if cc:
-            raise ValueError(f"fsmc.export.verify: C compiler {cc!r} not found")
+def find_compiler(cc: str | None = None) -> list[str]:
+    """The C compiler's command (a list, e.g. ``["ccache", "gcc"]``): ``cc``, else $CC, else
+    the first of cc, gcc, clang on the PATH. `ValueError` when there is none."""
+    given = [("cc=", cc)] if cc else []
+    if os.environ.get("CC"):
+        given.append(("$CC", os.environ["CC"]))
+    for where, text in given:
+        words = shlex.split(text)
+        if not words or shutil.which(words[0]) is None:
+            raise ValueError(f"fsmc.export.verify: the C compiler {text!r} ({where}) is not found")
+        return [shutil.which(words[0])] + words[1:]
+    for name in ("cc", "gcc", "clang"):
+        if shutil.which(name):
+            return [shutil.which(name)]
     raise ValueError("fsmc.export.verify: no C compiler found (cc, gcc or clang on the PATH, "
-                     "or $CC); install one or pass cc=")
+                     "or $CC); install one or give one (cc=, fsmc export --cc)")
 
 
 def _columns(prefix: str, n: int) -> list[str]:
@@ -104,9 +110,17 @@ def verify(export, scenario, *, key=None, environment=None, cc: str | None = Non
     if int(scenario.n) != n:
         raise ValueError(f"fsmc.export.verify: the scenario has n = {scenario.n} axes, the "
                          f"export {n}")
-    if float(np.asarray(scenario.dt)) != export.dt:
-        raise ValueError(f"fsmc.export.verify: the scenario's dt = {float(np.asarray(scenario.dt))!r} s "
-                         f"differs from the export's {export.dt!r} s")
+    dt = np.asarray(scenario.dt)
+    same = float(dt) == export.dt or (dt.dtype == np.float32 and dt == np.float32(export.dt))
+    if not same:
+        raise ValueError(f"fsmc.export.verify: the scenario's dt = {float(dt)!r} s differs from "
+                         f"the export's {export.dt!r} s")
+    scenario = scenario.replace(dt=np.asarray(export.dt))  # a float32 copy of it: the export's
+    for name, text in export.texts().items():
+        path = export.out_dir / name
+        if not path.is_file() or path.read_text(encoding="utf-8") != text:
+            raise ValueError(f"fsmc.export.verify: {path} is not what this export wrote (edited, "
+                             "removed, or another export into the folder); export again")
     if environment is not None and not export.force_loop:
         raise ValueError("fsmc.export.verify: the simulator runs eq. 13's force loop with an "
                          "environment; export with force_loop=True to verify a run in contact")
@@ -149,7 +163,7 @@ def verify(export, scenario, *, key=None, environment=None, cc: str | None = Non
         out.write_text("trajectory.csv", buf.getvalue())
         folder = out.path
         tmp = f".fsmc-tmp-replay-{secrets.token_hex(6)}"
-        cmd = [compiler, *harness.FLAGS, *(SANITIZE if sanitize else ()), "-o", tmp,
+        cmd = [*compiler, *harness.FLAGS, *(SANITIZE if sanitize else ()), "-o", tmp,
                harness.REPLAY, c_code.SOURCE, "-lm"]
         built = subprocess.run(cmd, cwd=folder, capture_output=True, text=True)
         if built.returncode != 0:
@@ -179,5 +193,5 @@ def verify(export, scenario, *, key=None, environment=None, cc: str | None = Non
     size = sum((export.out_dir / f).stat().st_size for f in (c_code.HEADER, c_code.SOURCE))
     return Verification(samples=int(sim.shape[0]), n=n, precision=precision,
                         max_abs_error=float(err.max()), max_rel_error=rel, tolerance=tol,
-                        ok=bool(rel <= tol), ns_per_step=ns, compiler=" ".join([compiler, *harness.FLAGS, *(SANITIZE if sanitize else ())]),
+                        ok=bool(rel <= tol), ns_per_step=ns, compiler=" ".join([*compiler, *harness.FLAGS, *(SANITIZE if sanitize else ())]),
                         warnings=built.stderr.strip(), sanitize=bool(sanitize), code_bytes=size)
