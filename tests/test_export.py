@@ -314,3 +314,23 @@ def test_a_machine_built_at_jax_default_precision_exports_its_decimal_dt(tmp_pat
     assert ex.dt == 1e-4
     assert "#define FSMC_DT 0.0001 " in (tmp_path / "c" / "fsmc_controller.h").read_text()
     assert export.verify(ex, sc, timing=False).ok
+
+
+@needs_cc
+def test_a_dense_ten_axis_map_with_unequal_manifolds_equals_the_simulator(tmp_path):
+    """n = 10: the simulator applies a dense map of ten or more coordinates as one dot
+    (`fsmc.model.function_map.DENSE_DOT`), the code as sums; Q differs from 1 per coordinate
+    and the first coefficients are negative. Double, 1e-12."""
+    n = 10
+    rng = np.random.default_rng(3)
+    J = rng.uniform(-1.0, 1.0, (n, n)) + 3.0 * np.eye(n)
+    J[:, 0] = -np.abs(J[:, 0])
+    plant = fsmc.Plant.create(mass=rng.uniform(1.0, 3.0, n), force_limit=200.0, viscous=2.0,
+                              quantum=1e-9)
+    gains = fsmc.Gains.create(n, C=rng.uniform(20.0, 60.0, n), Q=rng.uniform(0.5, 2.0, n),
+                              D=rng.uniform(30.0, 90.0, n))
+    ctrl = fsmc.Controller(function_map=fsmc.FunctionMap.linear(J), estimator="dob_function")
+    sc = fsmc.sine_scenario(n, 1.0, amplitude=1e-5, dis_std=0.5)
+    ex = export.c_controller(plant, gains, ctrl, 1e-4, tmp_path / "c")
+    assert "#define FSMC_N 10" in (tmp_path / "c" / "fsmc_controller.h").read_text()
+    assert _check(export.verify(ex, sc, timing=False)).max_rel_error <= 1e-12
