@@ -43,7 +43,7 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run, parser=p)
 
 
-def _study_of_result(path: Path, x64: bool):
+def _study_of_result(path: Path):
     """(study, result.json path) of a tune result: the system it recorded, else its study file."""
     from fsmc.studies import study as fstudy
 
@@ -78,7 +78,7 @@ def run(args) -> int:
             src = None if args.source is None else Path(args.source)
             gains_file = args.gains
             if src is not None and (src.is_dir() or src.suffix.lower() == ".json"):
-                st, result_file = _study_of_result(src, not args.float32)
+                st, result_file = _study_of_result(src)
                 gains_file = gains_file or str(result_file)
                 name = safe_name(src.parent.name if src.suffix.lower() == ".json" else src.name)
             else:

@@ -75,8 +75,6 @@ class Constants:
 
     n: int
     dt: float
-    matrix: tuple
-    inverse: tuple
     controller: Controller
     force_loop: bool
     float32: bool
@@ -108,6 +106,27 @@ class _Writer:
     def lit(self, x: float) -> str:
         return _c_literal(x, self.k.float32)
 
+    # A product and the sum that uses it. Double: the two roundings C's expression has (the
+    # Makefile's -ffp-contract=off keeps them). Float: one fused multiply-add, where the
+    # float32 simulation computes one (XLA:CPU on a host with FMA: LLVM contracts a product
+    # into the sum or difference that uses it). An open-loop replay integrates every rounding
+    # difference (the DOB's z and eq. 8's previous control are integrators inside the
+    # controller): without the fused forms the float code drifts from the float32 simulation
+    # by up to 2e-5 of the force in 10,000 samples (eq. 8), with them by 1e-9 (the DOBs: from
+    # 1e-5 to 1e-6). On a target without hardware FMA, fmaf is a slower library call.
+
+    def mul_add(self, a: str, b: str, c: str) -> str:
+        """``a * b + c``."""
+        return f"fmaf({a}, {b}, {c})" if self.k.float32 else f"{a} * {b} + {c}"
+
+    def add_mul(self, c: str, a: str, b: str) -> str:
+        """``c + a * b``."""
+        return f"fmaf({a}, {b}, {c})" if self.k.float32 else f"{c} + {a} * {b}"
+
+    def sub_mul(self, c: str, a: str, b: str) -> str:
+        """``c - a * b``."""
+        return f"fmaf(-{a}, {b}, {c})" if self.k.float32 else f"{c} - {a} * {b}"
+
     def matvec(self, matrix, x: str) -> list[str]:
         """The rows of ``matrix @ x`` as C expressions over ``x[j]``: the simulator's sums in
         its order (`fsmc.model.function_map.matvec_rows`: unit coefficients as additions,
@@ -126,9 +145,9 @@ class _Writer:
                     continue
                 if fused and product is not None:
                     rest = e if c == 1.0 else (f"-{e}" if c == -1.0 else f"{self.lit(c)} * {e}")
-                    acc = f"fmaf({product[0]}, {product[1]}, {rest})"
+                    acc = self.mul_add(product[0], product[1], rest)
                 elif fused and c not in (1.0, -1.0):
-                    acc = f"fmaf({self.lit(c)}, {e}, {acc})"
+                    acc = self.add_mul(acc, self.lit(c), e)
                 elif c == 1.0:
                     acc = f"{acc} + {e}"
                 elif c == -1.0:
@@ -153,7 +172,6 @@ def constants(plant: Plant, gains: Gains, controller: Controller, dt: float, *,
     from fsmc.model.lanes import split
     from fsmc.model.smc import REACHING
 
-    fm = controller.function_map
     n = plant.n
     with jax.enable_x64(not float32):
         dtype = jnp.float32 if float32 else jnp.float64
@@ -200,42 +218,8 @@ def constants(plant: Plant, gains: Gains, controller: Controller, dt: float, *,
             values["COULOMB"] = (per_axis("coulomb"), "N", "modelled Coulomb friction")
             values["V_S"] = (float(np.asarray(arr(plant.v_s))), "m/s", "Coulomb tanh smoothing")
         dt_value = float(np.asarray(dt_a))
-    return Constants(n, dt_value, fm.matrix, fm.inverse_matrix, controller, force_loop, float32,
+    return Constants(n, dt_value, controller, force_loop, float32,
                      values)
-
-
-# float: where the float32 simulation (XLA:CPU on a host with FMA, LLVM contracting a product
-# into the sum or difference that uses it) computes a fused multiply-add, the float code does
-# too (fmaf). An open-loop replay integrates every rounding difference (the DOB's z and eq. 8's
-# previous control are integrators inside the controller), so this is what keeps the float
-# code to the float32 simulation: without the fused forms eq. 8 drifts to 2e-5 of the force in
-# 10,000 samples, with them 1e-9 (the DOBs: 1e-5 and 1e-6). On a target without hardware FMA,
-# fmaf is a slower library call; the double code uses none.
-FUSED = {
-    "A_V[i] * s->qd_meas[i] + (1.0e+00f - A_V[i]) * (q_meas[i] - s->q_prev[i]) / FSMC_DT":
-        "fmaf(A_V[i], s->qd_meas[i], (1.0e+00f - A_V[i]) * (q_meas[i] - s->q_prev[i]) / FSMC_DT)",
-    "s->z[i] - OBS_L[i] * phid[i]": "fmaf(-OBS_L[i], phid[i], s->z[i])",
-    "s->theta[i] + FSMC_DT * K_F[i] * (s->f_ref[i] - f_phi[i])":
-        "fmaf(FSMC_DT * K_F[i], s->f_ref[i] - f_phi[i], s->theta[i])",
-    "C[i] * e[i] + Q[i] * ed[i]": "fmaf(C[i], e[i], Q[i] * ed[i])",
-    "sigma[i] - s->theta[i] + GAMMA[i] * f_phi[i]": "fmaf(GAMMA[i], f_phi[i], sigma[i] - s->theta[i])",
-    "sigma[i] * sigma[i] + EPS2[i]": "fmaf(sigma[i], sigma[i], EPS2[i])",
-    "(C[i] * ed[i] + psi[i])": "fmaf(C[i], ed[i], psi[i])",
-    "OBS_A[i] * s->z[i] + OBS_B[i] * (x[i] + OBS_L[i] * phid[i])":
-        "fmaf(OBS_A[i], s->z[i], OBS_B[i] * fmaf(OBS_L[i], phid[i], x[i]))",
-    "OBS_A[i] * s->z[i] + OBS_B[i] * (force[i] + mom[i])":
-        "fmaf(OBS_A[i], s->z[i], OBS_B[i] * (force[i] + mom[i]))",
-    "OBS_A[i] * s->z_load[i] + OBS_B[i] * x[i]": "fmaf(OBS_A[i], s->z_load[i], OBS_B[i] * x[i])",
-    "OBS_A[i] * s->z_load[i] + OBS_B[i] * t[i]": "fmaf(OBS_A[i], s->z_load[i], OBS_B[i] * t[i])",
-    "GRAVITY_LOAD[i] + VISCOUS[i] * qd[i] + COULOMB[i] * fsmc_tanhf(qd[i] / V_S)":
-        "fmaf(COULOMB[i], fsmc_tanhf(qd[i] / V_S), fmaf(VISCOUS[i], qd[i], GRAVITY_LOAD[i]))",
-}
-
-
-def _fused(line: str) -> str:
-    for plain, fused in FUSED.items():
-        line = line.replace(plain, fused)
-    return line
 
 
 def _array_decl(w: _Writer, name: str, value, unit: str, what: str) -> str:
@@ -333,8 +317,9 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
         rows = "\n".join(f"    y[{i}] = {e};" for i, e in enumerate(w.matvec(matrix, "x")))
         return f"/* {what} */\nstatic void {name}(const {R} x[FSMC_N], {R} y[FSMC_N])\n{{\n{rows}\n}}\n"
 
-    maps = mapping("map_to_function", k.matrix, "y = J x: axis space to function space") + "\n"
-    maps += mapping("map_to_axes", k.inverse, "y = inv(J) x: function space back to the axes")
+    fm = c.function_map
+    maps = mapping("map_to_function", fm.matrix, "y = J x: axis space to function space") + "\n"
+    maps += mapping("map_to_axes", fm.inverse_matrix, "y = inv(J) x: function space back to the axes")
 
     # fsmc_init
     init = ["    int i;", "    for (i = 0; i < FSMC_N; ++i) {",
@@ -353,6 +338,7 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
                  "        for (i = 0; i < FSMC_N; ++i) s->z[i] = OBS_L[i] * phid0[i];", "    }"]
     init.append("    s->started = 0;")
 
+    power_gain = f"RHO[i] * {fn('pow')}({w.mul_add('sigma[i]', 'sigma[i]', 'EPS2[i]')}, EXPO[i])"
     L = []  # fsmc_step body (its arrays are declared below, those it uses)
     a = L.append
     if k.force_loop:
@@ -364,13 +350,14 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
     a("")
     a("    /* the velocity estimate: filtered backward difference of the measured positions */")
     a("    for (i = 0; i < FSMC_N; ++i)")
-    a(f"        qd[i] = !s->started ? s->qd_meas[i]")
-    a(f"                : A_V[i] * s->qd_meas[i] + ({one} - A_V[i]) * (q_meas[i] - s->q_prev[i]) / FSMC_DT;")
+    a("        qd[i] = !s->started ? s->qd_meas[i]")
+    a("                : " + w.mul_add("A_V[i]", "s->qd_meas[i]",
+                                    f"({one} - A_V[i]) * (q_meas[i] - s->q_prev[i]) / FSMC_DT") + ";")
     a("    map_to_function(qd, phid);")
     a("")
     if est == "dob_function":
         a("    /* disturbance estimate of the observer in function space */")
-        a("    for (i = 0; i < FSMC_N; ++i) d_phi[i] = s->z[i] - OBS_L[i] * phid[i];")
+        a("    for (i = 0; i < FSMC_N; ++i) d_phi[i] = " + w.sub_mul("s->z[i]", "OBS_L[i]", "phid[i]") + ";")
     elif est == "dob_robot":
         a("    /* disturbance estimate of the observer on each axis, then in function space */")
         a("    for (i = 0; i < FSMC_N; ++i) {")
@@ -398,7 +385,8 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
         a("    map_to_function(f_m, f_phi);")
         a("    for (i = 0; i < FSMC_N; ++i) {")
         a(f"        if (!in_contact) f_phi[i] = {zero};")
-        a(f"        s->theta[i] = in_contact ? s->theta[i] + FSMC_DT * K_F[i] * (s->f_ref[i] - f_phi[i]) : {zero};")
+        theta = w.add_mul("s->theta[i]", "FSMC_DT * K_F[i]", "(s->f_ref[i] - f_phi[i])")
+        a(f"        s->theta[i] = in_contact ? {theta} : {zero};")
         a("    }")
     a("")
     a("    /* sliding variable (eq. 3, 13), reaching law (eq. 7), desired acceleration (eq. 6) */")
@@ -412,17 +400,17 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
     a("    for (i = 0; i < FSMC_N; ++i) {")
     a("        ed[i] = phid[i] - phid_ref[i];")
     a("        e[i] = phi[i] - phi_ref[i];")
-    a("        sigma[i] = C[i] * e[i] + Q[i] * ed[i];")
+    a("        sigma[i] = " + w.mul_add("C[i]", "e[i]", "Q[i] * ed[i]") + ";")
     if k.force_loop:
-        a("        sigma[i] = sigma[i] - s->theta[i] + GAMMA[i] * f_phi[i];")
+        a("        sigma[i] = " + w.add_mul("sigma[i] - s->theta[i]", "GAMMA[i]", "f_phi[i]") + ";")
     if est == "previous" and k.float32:
         pass  # eq. 8 fuses the reaching law into its increment below
     elif c.reaching == "linear":
         a("        psi[i] = D[i] * sigma[i];")
     else:
-        a(f"        psi[i] = RHO[i] * {fn('pow')}(sigma[i] * sigma[i] + EPS2[i], EXPO[i]) * sigma[i];")
+        a(f"        psi[i] = {power_gain} * sigma[i];")
     if est != "previous":  # eq. 8 corrects the previous control instead
-        a("        phidd_des[i] = phidd_ref[i] - (C[i] * ed[i] + psi[i]) / Q[i];")
+        a("        phidd_des[i] = phidd_ref[i] - (" + w.mul_add("C[i]", "ed[i]", "psi[i]") + ") / Q[i];")
     a("    }")
     a("")
     a("    /* control in function space: equivalent-control estimate plus the desired acceleration */")
@@ -435,9 +423,8 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
         a("    for (i = 0; i < FSMC_N; ++i)")
         step = "(sigma[i] - (!s->started ? sigma[i] : s->sigma_prev[i])) / FSMC_DT"
         if k.float32:  # the simulator fuses psi's last product into this sum
-            gain = "D[i]" if c.reaching == "linear" else \
-                "RHO[i] * powf(fmaf(sigma[i], sigma[i], EPS2[i]), EXPO[i])"
-            a(f"        u[i] = x[i] - fmaf({gain}, sigma[i], {step}) / Q[i];")
+            gain = "D[i]" if c.reaching == "linear" else power_gain
+            a(f"        u[i] = x[i] - {w.add_mul(step, gain, 'sigma[i]')} / Q[i];")
         else:
             a(f"        u[i] = x[i] - ({step} + psi[i]) / Q[i];")
     else:
@@ -457,9 +444,12 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
     if est == "dob_function":
         a("    for (i = 0; i < FSMC_N; ++i) t[i] = force[i] / MASS_NOMINAL[i];")
         a("    map_to_function(t, x);")
-        a("    for (i = 0; i < FSMC_N; ++i) s->z[i] = OBS_A[i] * s->z[i] + OBS_B[i] * (x[i] + OBS_L[i] * phid[i]);")
+        inner = w.add_mul("x[i]", "OBS_L[i]", "phid[i]")
+        a("    for (i = 0; i < FSMC_N; ++i) s->z[i] = "
+          + w.mul_add("OBS_A[i]", "s->z[i]", f"OBS_B[i] * ({inner})") + ";")
     elif est == "dob_robot":
-        a("    for (i = 0; i < FSMC_N; ++i) s->z[i] = OBS_A[i] * s->z[i] + OBS_B[i] * (force[i] + mom[i]);")
+        a("    for (i = 0; i < FSMC_N; ++i) s->z[i] = "
+          + w.mul_add("OBS_A[i]", "s->z[i]", "OBS_B[i] * (force[i] + mom[i])") + ";")
     elif est == "previous":
         a("    for (i = 0; i < FSMC_N; ++i) {")
         a("        s->force_prev[i] = force[i];")
@@ -468,13 +458,17 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
     if observer:
         a("    /* the modelled loads (gravity, friction at the estimated velocity), filtered */")
         a("    for (i = 0; i < FSMC_N; ++i)")
-        a(f"        t[i] = GRAVITY_LOAD[i] + VISCOUS[i] * qd[i] + COULOMB[i] * {fn('tanh')}(qd[i] / V_S);")
+        load = w.add_mul(w.add_mul("GRAVITY_LOAD[i]", "VISCOUS[i]", "qd[i]"), "COULOMB[i]",
+                         f"{fn('tanh')}(qd[i] / V_S)")
+        a(f"        t[i] = {load};")
         if est == "dob_function":
             a("    for (i = 0; i < FSMC_N; ++i) t[i] = t[i] / MASS_NOMINAL[i];")
             a("    map_to_function(t, x);")
-            a("    for (i = 0; i < FSMC_N; ++i) s->z_load[i] = OBS_A[i] * s->z_load[i] + OBS_B[i] * x[i];")
+            a("    for (i = 0; i < FSMC_N; ++i) s->z_load[i] = "
+              + w.mul_add("OBS_A[i]", "s->z_load[i]", "OBS_B[i] * x[i]") + ";")
         else:
-            a("    for (i = 0; i < FSMC_N; ++i) s->z_load[i] = OBS_A[i] * s->z_load[i] + OBS_B[i] * t[i];")
+            a("    for (i = 0; i < FSMC_N; ++i) s->z_load[i] = "
+              + w.mul_add("OBS_A[i]", "s->z_load[i]", "OBS_B[i] * t[i]") + ";")
     a("")
     a("    for (i = 0; i < FSMC_N; ++i) {")
     a("        s->q_prev[i] = q_meas[i];")
@@ -482,8 +476,6 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
     a("    }")
     a("    s->started = 1;")
 
-    if k.float32:
-        L[:] = [_fused(line) for line in L]
     arrays = ("qd", "phid", "t", "u", "x", "phi", "phi_ref", "phid_ref", "phidd_ref", "e", "ed",
               "sigma", "psi", "phidd_des", "d_phi", "mom", "d_axes", "f_m", "f_phi")
     text = "\n".join(L)

@@ -79,7 +79,6 @@ def replay_text(k: Constants) -> str:
 {docs}
  * OUT.csv: t (the input's t column, else the sample index times FSMC_DT), F1..F{k.n} [N].
  */
-#include <errno.h>
 #include <float.h>
 #include <math.h>
 #include <stdio.h>
@@ -215,7 +214,6 @@ int main(int argc, char **argv)
         }}
         for (c = 0; c < count; ++c) {{
             char *end;
-            errno = 0;
             values[c] = strtod(fields[c], &end);
             if (end == fields[c] || *end != '\\0' || !(fabs(values[c]) <= LIMIT)) {{
                 fprintf(stderr, "replay: %s line %lu column %s: '%s' is not a finite number%s\\n",

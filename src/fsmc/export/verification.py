@@ -12,6 +12,7 @@ are compared sample by sample. Everything is written inside the export's folder.
 from __future__ import annotations
 
 import dataclasses
+import io
 import os
 import re
 import secrets
@@ -156,8 +157,6 @@ def verify(export, scenario, *, key=None, environment=None, cc: str | None = Non
     table = np.column_stack([wide(traj.t)] + [wide(v) for v in blocks.values()])
 
     with OutputDir(export.out_dir, VERIFY_FILES) as out:
-        import io
-
         buf = io.StringIO()
         np.savetxt(buf, table, fmt="%.17g", delimiter=",", header=",".join(header), comments="")
         out.write_text("trajectory.csv", buf.getvalue())
@@ -190,7 +189,7 @@ def verify(export, scenario, *, key=None, environment=None, cc: str | None = Non
                            f"simulator {sim.shape}")
     err = np.abs(forces - sim)
     rel = _relative(err, sim)
-    size = sum((export.out_dir / f).stat().st_size for f in (c_code.HEADER, c_code.SOURCE))
+    size = sum(export.code_size().values())
     return Verification(samples=int(sim.shape[0]), n=n, precision=precision,
                         max_abs_error=float(err.max()), max_rel_error=rel, tolerance=tol,
                         ok=bool(rel <= tol), ns_per_step=ns, compiler=" ".join([*compiler, *harness.FLAGS, *(SANITIZE if sanitize else ())]),
