@@ -169,15 +169,18 @@ def verify(export, scenario, *, key=None, environment=None, cc: str | None = Non
             raise RuntimeError(f"fsmc.export.verify: the C compiler failed ({' '.join(cmd)}):\n"
                                f"{built.stderr}")
         os.replace(folder / tmp, folder / "replay")
-        run = [os.path.join(".", "replay"), "trajectory.csv", "forces.csv"]
+        written = f".fsmc-tmp-forces-{secrets.token_hex(6)}.csv"  # renamed over forces.csv
+        run = [os.path.join(".", "replay"), "trajectory.csv", written]
         if not timing or sanitize:
             run.append("--no-timing")
         env = dict(os.environ, ASAN_OPTIONS="detect_leaks=1:abort_on_error=0",
                    UBSAN_OPTIONS="print_stacktrace=1:halt_on_error=1")
         ran = subprocess.run(run, cwd=folder, capture_output=True, text=True, env=env)
         if ran.returncode != 0:
+            (folder / written).unlink(missing_ok=True)
             raise RuntimeError(f"fsmc.export.verify: the replay failed (exit {ran.returncode}):\n"
                                f"{ran.stderr}")
+        os.replace(folder / written, folder / "forces.csv")
         forces = np.loadtxt(folder / "forces.csv", delimiter=",", skiprows=1, ndmin=2)[:, 1:]
     ns = None
     m = re.search(r"fsmc_step: ([0-9.eE+-]+) ns per call", ran.stderr)
