@@ -19,7 +19,7 @@ The package is layered; each layer imports only the layers above it in this list
 """
 
 from fsmc.model.controller import Controller
-from fsmc.model.environment import Environment
+from fsmc.model.environment import Environment, Operator
 from fsmc.model.function_map import EQ26, FunctionMap
 from fsmc.model.gains import Gains, paper_gains
 from fsmc.model.plant import Plant, paper_plant
@@ -66,7 +66,7 @@ def __getattr__(name):
 
 
 __all__ = ["Machine", "machines", "sine_scenario", "baseline", "tune_pareto", "ParetoFront",
-    "Controller", "Environment", "EQ26", "FunctionMap", "Gains", "Plant", "Scenario",
+    "Controller", "Environment", "EQ26", "FunctionMap", "Gains", "Operator", "Plant", "Scenario",
     "Trajectory", "function_disturbance", "metrics", "paper_gains", "paper_plant",
     "paper_scenario", "simulate", "evaluate", "sweep", "batch_gains", "tune",
     "random_search", "TuneResult", "references", "value_and_grad", "use_all_cpu_cores",

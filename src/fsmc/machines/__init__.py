@@ -3,7 +3,7 @@ names with units and a default scenario, bundled as a `Machine`.
 
     >>> import fsmc
     >>> fsmc.machines.names()
-    ('paper', 'single_axis', 'gantry', 'stewart')
+    ('paper', 'single_axis', 'gantry', 'stewart', 'bilateral')
     >>> m = fsmc.machines.get("gantry")
     >>> traj = fsmc.simulate(m.plant, m.gains, m.scenario, controller=m.controller())
 
@@ -15,13 +15,14 @@ A machine of your own is a `Machine` built the same way (or a study's ``[plant]`
 from __future__ import annotations
 
 from fsmc.machines.machine import Machine, Name
-from fsmc.machines import gantry, paper, single_axis, stewart
+from fsmc.machines import bilateral, gantry, paper, single_axis, stewart
 
 _BUILDERS = {
     "paper": paper.machine,
     "single_axis": single_axis.machine,
     "gantry": gantry.machine,
     "stewart": stewart.machine,
+    "bilateral": bilateral.machine,
 }
 
 

@@ -48,7 +48,9 @@ class Machine:
     Fields: ``name``; ``plant`` (`fsmc.Plant`, n axes); ``function_map`` (the role map,
     `fsmc.FunctionMap`); ``gains`` (default `fsmc.Gains`); ``scenario`` (a default
     `fsmc.Scenario`); ``axes`` and ``coordinates`` (n `Name`s each, with units); ``source``
-    (where the numbers come from).
+    (where the numbers come from); ``roles``, ``operator``, ``environment``: the roles of the
+    coordinates (`fsmc.Controller.roles`) and the default operator and environment of a machine
+    that interacts (the bilateral pair), else None.
 
     Example:
         >>> m = fsmc.machines.get("single_axis")
@@ -64,6 +66,9 @@ class Machine:
     axes: tuple[Name, ...]
     coordinates: tuple[Name, ...]
     source: str = ""
+    roles: tuple[str, ...] | None = None  # the coordinates' roles (None: all "motion")
+    operator: object = None  # a default `fsmc.Operator` (the hand on the master), or None
+    environment: object = None  # a default `fsmc.Environment`, or None
 
     def __post_init__(self):
         n = self.plant.n
@@ -90,7 +95,9 @@ class Machine:
         return tuple(c.name for c in self.coordinates)
 
     def controller(self, **options) -> Controller:
-        """A `fsmc.Controller` with this machine's role map and ``options``."""
+        """A `fsmc.Controller` with this machine's role map, its roles and ``options``."""
+        if self.roles is not None:
+            options.setdefault("roles", self.roles)
         return Controller(function_map=self.function_map, **options)
 
     def replace(self, **fields) -> "Machine":

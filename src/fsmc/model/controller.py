@@ -15,6 +15,7 @@ FORCE_SENSORS = ("ideal", "observer")
 DOB_DISCRETISATIONS = estimators.DISCRETISATIONS
 SENSOR_LOCATIONS = ("motor", "load")
 MAX_DELAY = 64  # samples; a longer computation delay is refused (the FIFO is unrolled)
+ROLES = ("motion", "force")  # what a function coordinate controls (section "Roles" of the docs)
 
 
 def _choice(name: str, value, allowed) -> None:
@@ -61,6 +62,7 @@ class Controller:
     dob_discretisation: str = "exact"
     delay: int = 0
     sensor_location: str = "motor"
+    roles: tuple[str, ...] | None = None
 
     def __post_init__(self):
         _choice("estimator", self.estimator, ESTIMATORS)
@@ -73,6 +75,16 @@ class Controller:
                 or not 0 <= self.delay <= MAX_DELAY):
             raise ValueError(f"Controller.delay must be a whole number of samples in "
                              f"[0, {MAX_DELAY}], got {self.delay!r}")
+        if self.roles is not None:
+            if isinstance(self.roles, str) or not isinstance(self.roles, (tuple, list)):
+                raise ValueError(f"Controller.roles must be a tuple of {ROLES} per function "
+                                 f"coordinate or None, got {self.roles!r}")
+            for c, r in enumerate(self.roles):
+                if not isinstance(r, str) or r not in ROLES:
+                    raise ValueError(f"Controller.roles[{c}] (coordinate {c + 1}) must be one of "
+                                     f"{ROLES}, got {r!r}")
+            object.__setattr__(self, "roles", tuple(self.roles))  # its size is checked
+            # against the machine's n where the controller meets a plant
         if not isinstance(self.ideal_sensor, bool):
             raise ValueError(f"Controller.ideal_sensor must be a bool, got {self.ideal_sensor!r}")
         for name in ("smoothing", "contact_threshold"):
@@ -95,6 +107,20 @@ class Controller:
                 "Controller.force_sensor='observer' builds on the DOB estimate and needs "
                 f"estimator 'dob_function' or 'dob_robot', got estimator={self.estimator!r}"
             )
+
+    def roles_for(self, n: int) -> tuple[str, ...]:
+        """The role of each of n coordinates (all ``"motion"`` when ``roles`` is None); a
+        ``roles`` of another length is refused naming both sizes."""
+        if self.roles is None:
+            return ("motion",) * n
+        if len(self.roles) != n:
+            raise ValueError(f"Controller.roles has {len(self.roles)} entries but the machine has "
+                             f"n = {n} function coordinates")
+        return self.roles
+
+    @property
+    def has_force_role(self) -> bool:
+        return self.roles is not None and "force" in self.roles
 
     def replace(self, **fields) -> "Controller":
         names = {f.name for f in dataclasses.fields(self)}

@@ -1,13 +1,20 @@
-"""The environment the axes can touch (paper eq. 2): a unilateral spring-damper per axis.
+"""The environment the axes can touch (paper eq. 2): a unilateral spring-damper per axis,
+and the operator's hand that holds the master of a bilateral pair.
 
 With penetration ``p = q - position``, ``f_env = max(0, stiffness p + damping qd)`` where
 ``p > 0`` and zero elsewhere (mode "exact"). Mode "smooth" replaces both switches with
 softplus/sigmoid of width ``width`` [m] so that gradients see the contact; it tends to "exact"
 as the width goes to zero.
+
+The operator (`Operator`) is the master's environment: a two-sided spring-damper pulled along
+the hand path ``x_h(t)`` of the scenario (held over the sample), ``f = -(stiffness (x_h - q) +
+damping (x_h' - q'))`` on its axis, in the same sign as the contact force (positive opposes
+positive q), so the hand's own force on the master is ``F_h = -f``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -18,6 +25,45 @@ import numpy as np
 from fsmc._pytree import AXES, Record, coerce, record, spec, static
 
 MODES = ("exact", "smooth")
+
+
+@record
+class Operator(Record):
+    """The operator's hand on one axis (the master, axis 0 by default): a spring-damper of
+    ``stiffness`` [N/m] and ``damping`` [N s/m] pulled along the scenario's hand path
+    (`fsmc.Scenario.from_arrays(..., hand_path=...)`; without one the hand holds still at the
+    axis's initial position). ``axis`` is static.
+
+    Example:
+        >>> op = fsmc.Operator.create(stiffness=200.0, damping=5.0)
+    """
+
+    stiffness: jax.Array = spec((), "nonneg", unit="N/m", doc="the hand's stiffness")
+    damping: jax.Array = spec((), "nonneg", unit="N s/m", doc="the hand's damping")
+    axis: int = static(0, doc="the axis the hand holds (the master)")
+
+    @classmethod
+    def create(cls, stiffness, damping=0.0, *, axis: int = 0) -> "Operator":
+        if isinstance(axis, (bool, np.bool_)) or not isinstance(axis, (int, np.integer)) or axis < 0:
+            raise ValueError(f"Operator.axis must be an axis index >= 0, got {axis!r}")
+        out = {}
+        for k, v in (("stiffness", stiffness), ("damping", damping)):
+            a = coerce(v, (), f"Operator.{k}")
+            if not isinstance(a, jax.core.Tracer):
+                x = np.asarray(a)
+                if x.ndim or not (np.isfinite(x) and x >= 0):
+                    raise ValueError(f"Operator.{k} must be a finite number >= 0, got {v!r}")
+            out[k] = a
+        return cls(**out, axis=int(axis))
+
+    def force(self, x_h, v_h, q, qd):
+        """The hand's force on its axis in the contact force's sign [N]."""
+        return -(self.stiffness * (x_h - q) + self.damping * (v_h - qd))
+
+
+def hand_force(stiffness, damping, x_h, v_h, q, qd):
+    """`Operator.force` on lanes (elementwise)."""
+    return -(stiffness * (x_h - q) + damping * (v_h - qd))
 
 
 @record
@@ -34,6 +80,21 @@ class Environment(Record):
     damping: jax.Array = spec(AXES, "nonneg", unit="N s/m")
     mode: str = static("exact", doc="'exact' or 'smooth' switches")
     width: float = static(1e-9, doc="m, smoothing length of mode 'smooth'")
+    operator: "Operator | None" = None  # the hand on the master (None: no operator)
+
+    @classmethod
+    def free(cls, n: int) -> "Environment":
+        """No surface under any of n axes (zero stiffness and damping): the environment of a
+        pair whose only contact is the operator's hand."""
+        z = jnp.zeros((int(n),))
+        return cls(position=z, stiffness=z, damping=z, mode="exact", width=1e-9)
+
+    def with_operator(self, operator: "Operator | None") -> "Environment":
+        """This environment with the operator's hand on its axis (None removes it)."""
+        if operator is not None and not isinstance(operator, Operator):
+            raise ValueError(f"operator must be a fsmc.Operator or None, got "
+                             f"{type(operator).__name__}")
+        return dataclasses.replace(self, operator=operator)
 
     @classmethod
     def create(cls, position, stiffness, damping, *, mode: str = "exact",
@@ -57,6 +118,16 @@ class Environment(Record):
                                  f"has n = {n} axes ({', '.join(f'{a}: {b}' for a, b in sizes.items())})")
         return cls(**{k: coerce(v, AXES, f"Environment.{k}", n) for k, v in raw.items()},
                    mode=mode, width=float(width))
+
+    @classmethod
+    def combine(cls, environment: "Environment | None", operator: "Operator | None",
+                n: int) -> "Environment | None":
+        """``environment`` with ``operator``'s hand (a free environment of n axes if there is
+        none); ``environment`` itself without an operator."""
+        if operator is None:
+            return environment
+        base = cls.free(n) if environment is None else environment
+        return base.with_operator(operator)
 
     def for_axes(self, n: int) -> "Environment":
         """This environment with scalar fields broadcast to n axes."""

@@ -12,6 +12,7 @@ independent per axis unless ``dis_mix`` (n, n) mixes them (``f = dis_std * dis_m
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
 
@@ -46,6 +47,8 @@ class Scenario(Record):
                               "f_noise = dis_std * dis_mix @ w, w standard normal per axis")
     n_sub: int = static(1, doc="RK4 substeps per sample")
     dis_hold: int = static(10, doc="samples each noise value is held")
+    hand_path: jax.Array | None = None  # (N,) m, the operator's intended path (None: none)
+    hand_velocity: jax.Array | None = None  # (N,) m/s, its velocity
 
     @property
     def n(self) -> int:
@@ -62,11 +65,13 @@ class Scenario(Record):
 
     @classmethod
     def from_arrays(cls, dt, q_ref, qd_ref, qdd_ref, f_dis, *, n_sub: int = 1, q0=None,
-                    qd0=None, f_ref=None) -> "Scenario":
+                    qd0=None, f_ref=None, hand_path=None, hand_velocity=None) -> "Scenario":
         """A scenario from recorded or synthetic signals (no random disturbance).
 
         Signals are (N, n) arrays for a machine of n axes. ``q0``/``qd0`` default to the
-        first reference sample; ``f_ref`` to zeros.
+        first reference sample; ``f_ref`` to zeros. ``hand_path`` (N,) [m]: the path the
+        operator's hand (`fsmc.Operator`) pulls the master along, held over each sample;
+        ``hand_velocity`` (N,) [m/s] its velocity (default: central differences of the path).
         """
         sig = {name: coerce(v, None, f"Scenario.{name}") for name, v in
                (("q_ref", q_ref), ("qd_ref", qd_ref), ("qdd_ref", qdd_ref), ("f_dis", f_dis))}
@@ -77,12 +82,42 @@ class Scenario(Record):
         qd0 = sig["qd_ref"][0] if (qd0 is None and first and sig["qd_ref"].ndim == 2
                                    and sig["qd_ref"].shape[0]) else qd0
         n = q_ref.shape[-1] if q_ref.ndim >= 1 else 1
-        return cls(
+        sc = cls(
             dt=coerce(dt, (), "Scenario.dt"), f_ref=f_ref, **sig,
             q0=coerce(q0 if q0 is not None else 0.0, AXES, "Scenario.q0", n),
             qd0=coerce(qd0 if qd0 is not None else 0.0, AXES, "Scenario.qd0", n),
             dis_std=coerce(0.0, ()), dis_mix=coerce(np.eye(n), None), n_sub=n_sub, dis_hold=1,
         )
+        if hand_path is None:
+            if hand_velocity is not None:
+                raise ValueError("Scenario.from_arrays: hand_velocity needs hand_path")
+            return sc
+        return sc.with_hand(hand_path, hand_velocity)
+
+    def with_hand(self, hand_path, hand_velocity=None) -> "Scenario":
+        """This scenario with the operator's hand path (N,) [m] and velocity (N,) [m/s]
+        (default: central differences of the path, `numpy.gradient`, second order)."""
+        path = coerce(hand_path, None, "Scenario.hand_path")
+        n_steps = self.n_steps
+        if jnp.ndim(path) != 1 or jnp.shape(path)[0] != n_steps:
+            raise ValueError(f"Scenario.hand_path must have shape ({n_steps},) (one value per "
+                             f"sample), got {tuple(jnp.shape(path))}")
+        if hand_velocity is None:
+            x = np.asarray(path, dtype=float)
+            dt = float(self.dt)
+            vel = (np.gradient(x, dt, edge_order=2) if n_steps >= 3 else
+                   np.gradient(x, dt) if n_steps == 2 else np.zeros_like(x))
+            hand_velocity = jnp.asarray(vel, dtype=jnp.result_type(float))
+        vel = coerce(hand_velocity, None, "Scenario.hand_velocity")
+        if jnp.shape(vel) != jnp.shape(path):
+            raise ValueError(f"Scenario.hand_velocity must have the hand path's shape "
+                             f"({n_steps},), got {tuple(jnp.shape(vel))}")
+        for name, v in (("hand_path", path), ("hand_velocity", vel)):
+            if not isinstance(v, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(v))):
+                bad = int(np.argmin(np.isfinite(np.asarray(v))))
+                raise ValueError(f"Scenario.{name} must be finite; sample {bad} is "
+                                 f"{float(np.asarray(v)[bad])!r}")
+        return dataclasses.replace(self, hand_path=path, hand_velocity=vel)
 
     @classmethod
     def from_reference(cls, q_ref, dt, *, f_dis=None, f_ref=None, n_sub: int = 1, q0=None,

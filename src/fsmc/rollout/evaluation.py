@@ -134,7 +134,7 @@ def _evaluate(plant, gains, scenario, key, environment, controller, metrics, seg
 def evaluate(plant: Plant, gains: Gains, scenario: Scenario, *,
              controller: Controller = Controller(), key: jax.Array | None = None,
              metrics: Sequence[str] = ("rms_error",), environment: Environment | None = None,
-             segment: int | None = None) -> dict[str, jax.Array]:
+             segment: int | None = None, operator=None) -> dict[str, jax.Array]:
     """Metrics of one run without storing its trajectory; differentiable, jit/vmap-able.
 
     Returns a dict metric name -> scalar, plus ``"diverged"`` and ``"invalid"`` (bools).
@@ -149,6 +149,7 @@ def evaluate(plant: Plant, gains: Gains, scenario: Scenario, *,
         >>> jax.grad(lambda g: fsmc.evaluate(plant, g, scenario)["rms_error"])(gains)
     """
     metrics = check_metrics(metrics)
+    environment = Environment.combine(environment, operator, getattr(plant, "n", None) or 0)
     check_inputs(plant, gains, scenario, controller, environment, key)
     if segment is not None and (not isinstance(segment, int) or isinstance(segment, bool) or segment < 1):
         raise ValueError(f"segment must be a positive int, got {segment!r}")

@@ -87,7 +87,7 @@ _simulate = jax.jit(run_trajectory, static_argnames=("controller",))
 
 def simulate(plant: Plant, gains: Gains, scenario: Scenario, *,
              controller: Controller = Controller(), key: jax.Array | None = None,
-             environment: Environment | None = None) -> Trajectory:
+             environment: Environment | None = None, operator=None) -> Trajectory:
     """Simulate the closed loop over ``scenario``; pure and jit/vmap-compatible.
 
     ``key`` draws the scenario's random disturbance and sensor noise (default
@@ -100,7 +100,11 @@ def simulate(plant: Plant, gains: Gains, scenario: Scenario, *,
         >>> traj = fsmc.simulate(fsmc.paper_plant(), fsmc.paper_gains(),
         ...                      fsmc.paper_scenario(horizon=1.0), key=jax.random.key(0))
         >>> fsmc.metrics.rms_error(traj)          # metres, function space
+
+    ``operator``: a `fsmc.Operator`, the hand that holds the master of a bilateral pair along
+    the scenario's hand path (it joins ``environment``, `fsmc.Environment.combine`).
     """
+    environment = Environment.combine(environment, operator, getattr(plant, "n", None) or 0)
     check_inputs(plant, gains, scenario, controller, environment, key)
     size = trajectory_bytes(scenario.n_steps, n_axes=plant.n)
     if size > TRAJECTORY_WARN_BYTES:

@@ -92,6 +92,7 @@ class Inputs(NamedTuple):
     phidd_ref: Lanes
     f_dis: Lanes  # N, deterministic disturbance per axis
     f_ref: Lanes  # N, function-space force reference
+    hand: Any = None  # (x_h, x_h') of the operator's hand, m and m/s (None: no operator)
 
 
 class Sample(NamedTuple):
@@ -155,6 +156,7 @@ class Loop:
     dis_hold: int = 1
     env_mode: str | None = None  # the environment's static contact mode (None: no contact)
     env_width: float = 0.0
+    operator_axis: int | None = None  # the axis the operator's hand holds (None: no operator)
 
     @classmethod
     def of(cls, controller: Controller, scenario: Scenario, environment=None) -> "Loop":
@@ -162,8 +164,9 @@ class Loop:
         environment's contact mode."""
         if environment is None:
             return cls(controller, scenario.n_sub, scenario.dis_hold)
+        op = environment.operator
         return cls(controller, scenario.n_sub, scenario.dis_hold, environment.mode,
-                   float(environment.width))
+                   float(environment.width), None if op is None else int(op.axis))
 
     @staticmethod
     def axis_of(p: Prepared):
@@ -190,7 +193,10 @@ class Loop:
     @property
     def interaction(self) -> bool:
         """Whether the interaction terms of eq. 13 can be non-zero (else they are left out)."""
-        return self.env_mode is not None or self.observer
+        return self.env_mode is not None or self.observer or self.controller.has_force_role
+
+    def roles(self, n: int) -> tuple[str, ...]:
+        return self.controller.roles_for(n)
 
     # --- before the loop --------------------------------------------------------------------
 
@@ -219,6 +225,11 @@ class Loop:
         if environment is not None:
             env = {f: _legs(getattr(environment, f), dtype) for f in Environment.specs()}
             shapes += [_batch(getattr(environment, f), True) for f in Environment.specs()]
+            op = environment.operator
+            if op is not None:
+                env["hand_stiffness"] = jnp.asarray(op.stiffness, dtype)
+                env["hand_damping"] = jnp.asarray(op.damping, dtype)
+                shapes += [jnp.shape(op.stiffness), jnp.shape(op.damping)]
         shape = tuple(np.broadcast_shapes(*shapes))
 
         ctrl = self.controller
@@ -245,6 +256,8 @@ class Loop:
                 bad.append(jnp.any((dyn.load_mass > 0) & ~(dyn.coupling_stiffness > 0), axis=-1))
         if environment is not None:
             bad += _violations(environment)
+            if environment.operator is not None:
+                bad += _violations(environment.operator)
         invalid = jnp.zeros(shape, bool)
         for b in bad:
             invalid = invalid | jnp.broadcast_to(b, shape)
@@ -254,10 +267,19 @@ class Loop:
         dtype = jnp.result_type(float)
         fm = self.controller.function_map
         q, qd, qdd = (_legs(getattr(scenario, n), dtype) for n in ("q_ref", "qd_ref", "qdd_ref"))
+        hand = None
+        if self.operator_axis is not None:
+            if scenario.hand_path is None:  # the hand holds the master where it starts
+                x0 = jnp.asarray(scenario.q0, dtype)[..., self.operator_axis]
+                hand = (jnp.full((scenario.n_steps,), x0, dtype),
+                        jnp.zeros((scenario.n_steps,), dtype))
+            else:
+                hand = (jnp.asarray(scenario.hand_path, dtype),
+                        jnp.asarray(scenario.hand_velocity, dtype))
         return Inputs(
             k=jnp.arange(scenario.n_steps, dtype=jnp.int32), q_ref=q, phi_ref=fm.phi(q),
             phid_ref=fm.velocity(q, qd), phidd_ref=fm.acceleration(q, qd, qdd),
-            f_dis=_legs(scenario.f_dis, dtype), f_ref=_legs(scenario.f_ref, dtype))
+            f_dis=_legs(scenario.f_dis, dtype), f_ref=_legs(scenario.f_ref, dtype), hand=hand)
 
     def _measure(self, p: Prepared, k, q: Lanes, extra: Lanes | None = None) -> Lanes:
         """q_meas (lane tuple) of positions q at sample k: noise (when pos_noise > 0, and the
@@ -306,11 +328,15 @@ class Loop:
     # --- one sample -------------------------------------------------------------------------
 
     def step(self, p: Prepared, s: State, x: Inputs, sensor_noise: Lanes | None = None,
-             force_input: Lanes | None = None) -> tuple[State, Sample]:
+             force_input: Lanes | None = None,
+             force_external: Lanes | None = None) -> tuple[State, Sample]:
         """One sample. ``sensor_noise`` (optional, m per leg) adds to the measurement that ends
         the sample, before the quantiser (an input of the linearisation). ``force_input``
         (optional, N per axis) adds to the force in force at the plant input, unknown to the
-        controller (the linearisation's input at the loop's input break point)."""
+        controller (the linearisation's input at the loop's input break point).
+        ``force_external`` (optional, N per axis, the contact force's sign) is an external
+        force held over the sample that the force sensor measures (the linearisation's
+        terminals of a bilateral pair: the operator's and the environment's force)."""
         ctrl, est = self.controller, self.estimator
         fm = ctrl.function_map
         P, G, dt = p.plant, p.gains, p.dt
@@ -323,6 +349,14 @@ class Loop:
         if p.env is not None:
             E = p.env
             f_true = each(self._contact, E["position"], E["stiffness"], E["damping"], s.q, s.qd)
+            if self.operator_axis is not None:
+                i = self.operator_axis
+                f_hand = envmod.hand_force(E["hand_stiffness"], E["hand_damping"], x.hand[0],
+                                           x.hand[1], s.q[i], s.qd[i])
+                f_true = f_true[:i] + (f_true[i] + f_hand,) + f_true[i + 1:]
+        if force_external is not None:
+            f_true = each(lambda a, b: a + b, f_true, force_external)
+        roles = self.roles(len(s.q))
         theta = f_phi = None
         if s.theta is not None:
             if self.observer:
@@ -333,21 +367,27 @@ class Loop:
                 f_meas = f_true
             # eq. 13: the interaction force is zero without contact, and theta integrates the
             # force error only in contact
+            # (a force coordinate's loop runs at every sample)
             in_contact = total(f_meas) > ctrl.contact_threshold
-            f_phi = each(lambda f: jnp.where(in_contact, f, 0.0), fm.to_function(m.q, f_meas))
-            theta = each(lambda th, kf, fr, fp: jnp.where(in_contact, th + dt * kf * (fr - fp), 0.0),
-                         s.theta, G["K_f"], x.f_ref, f_phi)
+            gate = tuple(None if r == "force" else in_contact for r in roles)
+            f_phi = each(lambda f, g: f if g is None else jnp.where(g, f, 0.0),
+                         fm.to_function(m.q, f_meas), gate)
+            theta = each(lambda th, kf, fr, fp, g: (th + dt * kf * (fr - fp) if g is None else
+                                                    jnp.where(g, th + dt * kf * (fr - fp), 0.0)),
+                         s.theta, G["K_f"], x.f_ref, f_phi, gate)
 
         # Sliding variable, reaching law, desired function acceleration (eqs. 3, 6, 7, 13).
+        # A force coordinate has no position term: its C is zero in eq. 3 and in eq. 6.
         ed = each(lambda a, b: a - b, m.phid, x.phid_ref)
         e = each(lambda a, b: a - b, fm.phi(m.q), x.phi_ref)
+        C = tuple(jnp.zeros_like(c) if r == "force" else c for c, r in zip(G["C"], roles))
         if theta is None:
-            sigma = each(sliding_variable, G["C"], G["Q"], e, ed)
+            sigma = each(sliding_variable, C, G["Q"], e, ed)
         else:
-            sigma = each(sliding_variable, G["C"], G["Q"], e, ed, theta, G["Gamma"], f_phi)
+            sigma = each(sliding_variable, C, G["Q"], e, ed, theta, G["Gamma"], f_phi)
         law_fn = REACHING[ctrl.reaching].psi
         psi = each(law_fn, *p.reach, sigma)
-        phidd_des = each(desired_acceleration, G["C"], G["Q"], x.phidd_ref, ed, psi)
+        phidd_des = each(desired_acceleration, C, G["Q"], x.phidd_ref, ed, psi)
         law = Law(sigma, psi, phidd_des, G["Q"], dt, x.k == 0)
 
         # Equivalent control (eq. 4) -> function-space control u, back to the legs, limit.
@@ -375,7 +415,9 @@ class Loop:
         held = p.held[x.k // self.dis_hold]
         f_dis = tuple(x.f_dis[i] + held[i] for i in range(len(x.f_dis)))
         applied = force if force_input is None else each(lambda a, b: a + b, force, force_input)
-        q, qd, extra = self._integrate(p, s, applied, f_dis)
+        if force_external is not None:  # held over the sample, like the disturbance
+            f_dis = each(lambda a, b: a + b, f_dis, force_external)
+        q, qd, extra = self._integrate(p, s, applied, f_dis, x.hand)
         q_s, qd_s = self._sensed(p, q, qd, extra)
         if ctrl.ideal_sensor:
             q_meas, qd_meas = q_s, qd_s
@@ -396,7 +438,7 @@ class Loop:
     def _contact(self, position, stiffness, damping, q, qd):
         return envmod.contact(self.env_mode, self.env_width, position, stiffness, damping, q, qd)
 
-    def _integrate(self, p: Prepared, s: State, force: Lanes, f_dis: Lanes):
+    def _integrate(self, p: Prepared, s: State, force: Lanes, f_dis: Lanes, hand=None):
         h, axis = p.dt / self.n_sub, self.axis_of(p)
 
         def one(i):
@@ -405,6 +447,12 @@ class Loop:
                 E = p.env
                 contact = functools.partial(self._contact, E["position"][i], E["stiffness"][i],
                                             E["damping"][i])
+                if i == self.operator_axis:  # the hand's spring-damper, its path held
+                    surface = contact
+
+                    def contact(q, qd, surface=surface):
+                        return surface(q, qd) + envmod.hand_force(
+                            E["hand_stiffness"], E["hand_damping"], hand[0], hand[1], q, qd)
             params = axesmod.axis_params(axis, p.plant, i)
             if axis is axesmod.RIGID:
                 state = axis.init(s.q[i], s.qd[i])

@@ -199,6 +199,37 @@ def check_environment(env: Environment | None, n: int | None = None) -> None:
     w = env.width
     if isinstance(w, bool) or not isinstance(w, (int, float)) or not (math.isfinite(w) and w > 0):
         raise ValueError(f"Environment.width must be a positive number, got {w!r}")
+    op = env.operator
+    if op is not None:
+        from fsmc.model.environment import Operator
+
+        if not isinstance(op, Operator):
+            raise ValueError(f"Environment.operator must be a fsmc.Operator or None, got "
+                             f"{type(op).__name__}")
+        if n is not None and not 0 <= op.axis < n:
+            raise ValueError(f"Operator.axis is {op.axis} but the plant has n = {n} axes "
+                             f"(0 .. {n - 1})")
+        _check_record(op, 0, n, scalar_ok=True)
+
+
+def check_roles(controller: Controller, gains, n: int) -> None:
+    """The controller's roles against a machine of n coordinates and its gains: a force
+    coordinate needs a force loop (``Gamma`` or ``K_f`` non-zero there), else it only holds its
+    velocity at zero; the error names the coordinate."""
+    roles = controller.roles_for(n)
+    if "force" not in roles:
+        return
+    G = np.asarray(gains.Gamma) if not isinstance(gains.Gamma, jax.core.Tracer) else None
+    K = np.asarray(gains.K_f) if not isinstance(gains.K_f, jax.core.Tracer) else None
+    if G is None or K is None:
+        return
+    G, K = np.broadcast_to(G, G.shape[:-1] + (n,)), np.broadcast_to(K, K.shape[:-1] + (n,))
+    for c, r in enumerate(roles):
+        if r == "force" and np.any((G[..., c] == 0) & (K[..., c] == 0)):
+            raise ValueError(f"Controller.roles[{c}] = 'force' (coordinate {c + 1}) needs a force "
+                             f"loop: Gains.Gamma[{c}] and Gains.K_f[{c}] are both 0, so the "
+                             f"coordinate would only hold its velocity at zero; give it a "
+                             f"compliance Gamma > 0 and/or a force gain K_f > 0")
 
 
 def check_scenario(sc: Scenario, n_axes: int | None = None) -> None:
@@ -231,6 +262,15 @@ def check_scenario(sc: Scenario, n_axes: int | None = None) -> None:
         else:
             _check_shape("Scenario", name, v, concrete(sp.shape, width), 0)
         _check_value("Scenario", name, v, sp.rule)
+    for name in ("hand_path", "hand_velocity"):
+        v = getattr(sc, name)
+        if v is None:
+            continue
+        _check_type("Scenario", name, v)
+        if tuple(np.shape(v)) != (n,) and n is not None:
+            raise ValueError(f"Scenario.{name} must have shape ({n},), one value per sample of "
+                             f"q_ref, got {tuple(np.shape(v))}")
+        _check_value("Scenario", name, v, "any")
 
 
 def check_key(key) -> None:
@@ -309,6 +349,7 @@ def check_inputs(plant, gains, scenario, controller, environment=None, key=None,
     check_scenario(scenario, n)
     check_environment(environment, n)
     controller.function_map.check_size(n)
+    check_roles(controller, gains, n)
     check_key(key)
     warn_stiff_friction(plant, scenario, stacklevel=4)
     warn_coarse_resonance(plant, scenario, stacklevel=4)
