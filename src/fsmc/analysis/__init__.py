@@ -16,6 +16,8 @@
 - robustness of the multivariable loop at the plant input (`fsmc.analysis.robustness`):
   `disk_margins` (loop-at-a-time and multiloop, with skew), `sigma_peaks` (of S and T),
   `delay_margin` (seconds and samples), `worst_case` over a batch of plants;
+- transparency of a bilateral pair (`fsmc.analysis.transparency`): `hybrid_matrix`
+  (Hannaford's H, ideal ``[[0, 1], [-1, 0]]``) and `transparency` (its deviation and band);
 - comparisons of controllers and gain sets (`fsmc.analysis.compare`).
 
 Everything is JAX: differentiable in the gains, jit-able, and batched over gain sets
@@ -44,6 +46,7 @@ from fsmc.analysis.robustness import (
     DelayMargin, DiskMargins, SigmaPeaks, delay_margin, disk_margins, input_loop,
     input_sensitivity, sigma_peaks, worst_case,
 )
+from fsmc.analysis.transparency import Transparency, hybrid_matrix, transparency
 from fsmc.analysis.margins import LoopReport, Margins, loop_report, margins, siso_margins, siso_report
 from fsmc.analysis.linear import (
     LinearModel, OperatingPoint, axis_labels, axis_names, coordinate_names, io_names,
@@ -62,4 +65,5 @@ __all__ = [
     "compare",
     "DelayMargin", "DiskMargins", "SigmaPeaks", "delay_margin", "disk_margins", "input_loop",
     "input_sensitivity", "sigma_peaks", "worst_case",
+    "Transparency", "hybrid_matrix", "transparency",
 ]

@@ -32,13 +32,18 @@ Inputs (per sample, held over the sample like the simulator's signals):
   break point. The closed-loop transfer ``H`` from ``f_in`` to ``force`` gives the loop
   transfer there, ``L = (I + H)^-1 - I`` (`LinearModel.to_control(opening="input")`,
   `fsmc.analysis.disk_margins`).
+- ``f_ext[i]`` [N]: an external force on axis i in the contact force's sign (positive opposes
+  positive q) that the force sensor measures, as the operator's hand and the environment are
+  measured: the terminals of a bilateral pair (`fsmc.analysis.hybrid_matrix`; the operator's
+  force on the master is ``-f_ext[master]``, the environment's on the slave ``f_ext[slave]``).
 
 Outputs: ``error[c]`` [m] (``phi(q) - phi_ref`` of the true state, the simulator's
 ``Trajectory.phi - phi_ref``), ``force[i]`` [N] (the leg force command in force, after
 the delay), ``d_hat[i]`` [N] (the
 DOB's estimate per leg; zero rows for "previous" and "none") and ``u[c]`` [m/s^2] (the applied
 force in function space, ``J F / mass_nominal``: the controller's output at the plant input
-seen in function coordinates, used for the loop-at-a-time sensitivities). The machine has n
+seen in function coordinates, used for the loop-at-a-time sensitivities) and ``velocity[i]`` [m/s] (the true axis velocity).
+The machine has n
 axes (n read from the plant, ``plant.n``) and n function coordinates: coordinates ``c`` are
 ``z``, ``AM3``, ``BM2`` for the paper's map (eq. 26) and ``phi1 .. phin`` otherwise, axes
 ``i`` are ``0 .. n-1``; ``linearize(..., coordinates=..., axes=...)`` names them otherwise
@@ -78,9 +83,10 @@ from fsmc.rollout.validate import check_environment, check_gains, check_plant
 
 DEFAULT_DT = 1e-4  # s, the paper's sample time (used when no scenario is given)
 PAPER_COORDINATES = ("z", "AM3", "BM2")  # eq. 26's coordinates, as signal names
-INPUT_GROUPS = ("f_dis", "d_phi", "noise", "ref", "ref_vel", "ref_acc", "f_in")
-OUTPUT_GROUPS = ("error", "force", "d_hat", "u")
-PER_AXIS = frozenset({"f_dis", "noise", "force", "d_hat", "f_in"})  # the other groups: per coordinate
+INPUT_GROUPS = ("f_dis", "d_phi", "noise", "ref", "ref_vel", "ref_acc", "f_in", "f_ext")
+OUTPUT_GROUPS = ("error", "force", "d_hat", "u", "velocity")
+PER_AXIS = frozenset({"f_dis", "noise", "force", "d_hat", "f_in", "f_ext", "velocity"})
+# (the other groups: per coordinate)
 NEWTON_STEPS = 4  # Newton iterations to the fixed point before the one that linearises there
 
 
@@ -295,12 +301,16 @@ class OperatingPoint(NamedTuple):
     load shape the operating point. A moving reference needs a linear map and no
     environment: the loop is then the same at every sample up to a shift of all positions.
 
+    ``hand`` [m]: where the operator's hand (`fsmc.Operator`) rests, e.g. pressing the pair
+    against a wall (default None: at the master's ``q_ref``, no hand force).
+
     Default: at rest on a zero reference, no disturbance.
     """
 
     q_ref: object = 0.0
     qd_ref: object = 0.0
     f_dis: object = 0.0
+    hand: object = None
 
 
 def _is_zero(x) -> bool:
@@ -352,7 +362,7 @@ def io_names(coordinates, axes) -> tuple[tuple[str, ...], tuple[str, ...]]:
 def linearize(plant: Plant, gains: Gains, controller: Controller = Controller(),
               scenario: Scenario | None = None, environment=None,
               at: OperatingPoint | None = None, *, reduce: bool = True, coordinates=None,
-              axes=None) -> LinearModel:
+              axes=None, operator=None) -> LinearModel:
     """The exact discrete-time linearisation of the closed loop (`LinearModel`).
 
     ``plant``, ``gains``: one configuration of n axes (n = ``plant.n``; vmap this function
@@ -360,7 +370,8 @@ def linearize(plant: Plant, gains: Gains, controller: Controller = Controller(),
     ``controller``: static choices (its estimator, reaching law, saturation, sensor, map, DOB
     discretisation); its map must act on n axes. ``scenario``:
     only its sample time ``dt`` and RK4 substeps ``n_sub`` are used (default 1e-4 s, 1).
-    ``environment``: an `fsmc.Environment` in contact at the operating point, or None.
+    ``environment``: an `fsmc.Environment` in contact at the operating point, or None;
+    ``operator``: a `fsmc.Operator` whose hand holds the master at the operating point.
     ``at``: the `OperatingPoint` (default: at rest on a zero reference). The quantiser is
     the identity and the sensor noise an input (module docstring). ``coordinates``,
     ``axes``: n names each for the signal names (strings, or objects with a ``.name``, such
@@ -380,6 +391,8 @@ def linearize(plant: Plant, gains: Gains, controller: Controller = Controller(),
         raise ValueError(f"controller must be a fsmc.Controller, got {type(controller).__name__}")
     n = check_plant(plant)
     check_gains(gains, n=n)
+    from fsmc.model.environment import Environment
+    environment = Environment.combine(environment, operator, n)
     check_environment(environment, n)
     controller.function_map.check_size(n)
     coords = _names(coordinates, n, "coordinates", coordinate_names(controller, n))
@@ -394,12 +407,18 @@ def linearize(plant: Plant, gains: Gains, controller: Controller = Controller(),
         raise ValueError("linearize: a moving operating point (at.qd_ref != 0) needs a linear "
                          "function map and no environment")
     dtype = jnp.result_type(float)
+    hand = at.hand
     try:
-        at = OperatingPoint(*(jnp.broadcast_to(jnp.asarray(x, dtype), (n,)) for x in at))
+        at = OperatingPoint(*(jnp.broadcast_to(jnp.asarray(x, dtype), (n,)) for x in at[:3]))
+        if hand is not None:
+            hand = jnp.asarray(hand, dtype)
+            if hand.ndim:
+                raise ValueError("hand")
+        at = at._replace(hand=hand)
     except (TypeError, ValueError):
         raise ValueError(f"linearize: the operating point's q_ref, qd_ref and f_dis must be "
-                         f"numbers or ({n},) arrays for the plant's n = {n} axes, got "
-                         f"shapes {[np.shape(x) for x in at]}") from None
+                         f"numbers or ({n},) arrays for the plant's n = {n} axes and its hand a "
+                         f"number, got shapes {[np.shape(x) for x in at]}") from None
     if not controller.function_map.is_linear and not isinstance(at.q_ref, jax.core.Tracer):
         controller.function_map.check_rank_at(at.q_ref)
     model = _linearize(plant, gains, jnp.asarray(dt, dtype), environment, at, controller, n_sub,
@@ -461,22 +480,27 @@ def _linearize(plant, gains, dt, environment, at, controller, n_sub, reduce, mov
     def closed_loop(x, u):
         """One sample of the loop in deviation-free coordinates: (x_next - shift, y)."""
         s = embed(unravel(x))
-        f_dis, d_phi, noise, r, rv, ra, f_in = (tuple(u[n_ax * j + i] for i in range(n_ax))
-                                                for j in range(len(INPUT_GROUPS)))
+        f_dis, d_phi, noise, r, rv, ra, f_in, f_ext = (
+            tuple(u[n_ax * j + i] for i in range(n_ax)) for j in range(len(INPUT_GROUPS)))
+        hand = None
+        if loop.operator_axis is not None:  # the hand rests where the master is held
+            i = loop.operator_axis
+            hand = (q_op[i] if at.hand is None else at.hand, v_op[i])
         f_fun = each(lambda mi, v: mi * v, mn, fm.to_robot(q_op, d_phi))
         inputs = Inputs(
             k=jnp.int32(1), q_ref=q_op,
             phi_ref=each(lambda a, b: a + b, phi_op, r),
             phid_ref=each(lambda a, b: a + b, phid_op, rv),
             phidd_ref=each(lambda a, b: a + b, phidd_op, ra),
-            f_dis=each(lambda a, b, c: a + b + c, f_op, f_dis, f_fun), f_ref=zero)
+            f_dis=each(lambda a, b, c: a + b + c, f_op, f_dis, f_fun), f_ref=zero, hand=hand)
         # the noise input adds to the measurement that ends the sample, before the
         # (identity) quantiser
         new, sample = loop.step(p, s, inputs, sensor_noise=None if ideal else noise,
-                                force_input=f_in)
+                                force_input=f_in, force_external=f_ext)
         error = each(lambda a, b: a - b, fm.phi(sample.q), inputs.phi_ref)
         u_phi = fm.to_function(q_op, each(lambda f, mi: f / mi, sample.force, mn))
-        y = jnp.concatenate([jnp.stack(t) for t in (error, sample.force, sample.d_hat, u_phi)])
+        y = jnp.concatenate([jnp.stack(t) for t in (error, sample.force, sample.d_hat, u_phi,
+                                                     sample.qd)])
         return ravel_pytree(project(new))[0] - shift, y
 
     u0 = jnp.zeros((m,), dtype)
@@ -491,7 +515,12 @@ def _linearize(plant, gains, dt, environment, at, controller, n_sub, reduce, mov
         """One Newton step on x = f(x), and the Jacobians at the x it starts from."""
         x = carry[0]
         (ax, yx), fx = jacobian(jnp.concatenate([x, u0]))
-        return x - jnp.linalg.solve(eye - ax[:, :n], x - fx), ax, yx
+        step = jnp.linalg.solve(eye - ax[:, :n], x - fx)
+        # A loop with a free integrator (a bilateral pair's common-mode position without
+        # operator or environment: every position is a fixed point) has a singular I - A; at
+        # such a point the residual is zero and so is the step.
+        step = jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0)
+        return x - step, ax, yx
 
     # Newton's method on x = f(x); the last pass runs from the converged point, so its
     # Jacobians are those at the fixed point and (differentiated through the iterations)

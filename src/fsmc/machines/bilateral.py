@@ -17,7 +17,8 @@ an impedance ``F_h / x' = 2 Q s / (Gamma s + K_f)``, a virtual mass ``2 Q / K_f`
 ``K_f / Gamma`` [rad/s] and a virtual damper ``2 Q / Gamma`` [N s/m] above it
 (`virtual_impedance`). Against a wall of stiffness ``k_e`` held by a hand of stiffness
 ``k_h``, the force error ``f_phi`` obeys ``f'' + (k Gamma / 2Q) f' + (k K_f / 2Q) f = 0`` with
-``k = k_h + k_e`` (`force_poles`): the rate the force gains set.
+``k = k_h + k_e`` (`force_poles`, which adds the hand's and the wall's damping): the rate
+the force gains set.
 
 Representative numbers, not one datasheet: two ironless linear motors on air or crossed-roller
 guides as in the linear-motor bilateral rigs of motion-control laboratories (moving masses
@@ -133,15 +134,17 @@ def virtual_impedance(gains: Gains, freqs, *, coordinate: int = 1, Q=None):
     return 2 * q * s / (G * s + K), (2 * q / K if K > 0 else np.inf)
 
 
-def force_poles(gains: Gains, stiffness: float, *, coordinate: int = 1):
+def force_poles(gains: Gains, stiffness: float, damping: float = 0.0, *, coordinate: int = 1):
     """The poles [1/s] of the force error ``F_h - F_e`` in ideal sliding mode when the pair is
-    held between a hand and a wall of total stiffness ``stiffness`` = k_h + k_e [N/m]:
-    roots of ``s^2 + (k Gamma / 2Q) s + k K_f / 2Q``."""
+    held between a hand and a wall of total stiffness ``stiffness`` = k_h + k_e [N/m] and
+    total damping ``damping`` = b_h + b_e [N s/m]: with the common mode ``x_c``,
+    ``f = (k x_c + b x_c') / 2``, ``Q x_c' = theta - Gamma f`` and ``theta' = -K_f f`` give the
+    roots of ``(2Q + b Gamma) s^2 + (k Gamma + b K_f) s + k K_f``."""
     G = float(np.asarray(gains.Gamma)[coordinate])
     K = float(np.asarray(gains.K_f)[coordinate])
     q = float(np.asarray(gains.Q)[coordinate])
-    k = float(stiffness)
-    return np.roots([1.0, k * G / (2 * q), k * K / (2 * q)])
+    k, b = float(stiffness), float(damping)
+    return np.roots([2 * q + b * G, k * G + b * K, k * K])
 
 
 def machine() -> Machine:

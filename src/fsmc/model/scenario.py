@@ -49,6 +49,7 @@ class Scenario(Record):
     dis_hold: int = static(10, doc="samples each noise value is held")
     hand_path: jax.Array | None = None  # (N,) m, the operator's intended path (None: none)
     hand_velocity: jax.Array | None = None  # (N,) m/s, its velocity
+    f_ext: jax.Array | None = None  # (N, n) N, measured external forces, held (None: none)
 
     @property
     def n(self) -> int:
@@ -65,13 +66,17 @@ class Scenario(Record):
 
     @classmethod
     def from_arrays(cls, dt, q_ref, qd_ref, qdd_ref, f_dis, *, n_sub: int = 1, q0=None,
-                    qd0=None, f_ref=None, hand_path=None, hand_velocity=None) -> "Scenario":
+                    qd0=None, f_ref=None, hand_path=None, hand_velocity=None,
+                    f_ext=None) -> "Scenario":
         """A scenario from recorded or synthetic signals (no random disturbance).
 
         Signals are (N, n) arrays for a machine of n axes. ``q0``/``qd0`` default to the
         first reference sample; ``f_ref`` to zeros. ``hand_path`` (N,) [m]: the path the
         operator's hand (`fsmc.Operator`) pulls the master along, held over each sample;
         ``hand_velocity`` (N,) [m/s] its velocity (default: central differences of the path).
+        ``f_ext`` (N, n) [N]: external forces on the axes that the force sensor measures
+        (a recorded operator's force, a known load), held over each sample, in the contact
+        force's sign (positive opposes positive q); default none.
         """
         sig = {name: coerce(v, None, f"Scenario.{name}") for name, v in
                (("q_ref", q_ref), ("qd_ref", qd_ref), ("qdd_ref", qdd_ref), ("f_dis", f_dis))}
@@ -88,6 +93,12 @@ class Scenario(Record):
             qd0=coerce(qd0 if qd0 is not None else 0.0, AXES, "Scenario.qd0", n),
             dis_std=coerce(0.0, ()), dis_mix=coerce(np.eye(n), None), n_sub=n_sub, dis_hold=1,
         )
+        if f_ext is not None:
+            fe = coerce(f_ext, None, "Scenario.f_ext")
+            if tuple(jnp.shape(fe)) != tuple(jnp.shape(q_ref)):
+                raise ValueError(f"Scenario.f_ext must have q_ref's shape {tuple(jnp.shape(q_ref))}"
+                                 f", got {tuple(jnp.shape(fe))}")
+            sc = dataclasses.replace(sc, f_ext=fe)
         if hand_path is None:
             if hand_velocity is not None:
                 raise ValueError("Scenario.from_arrays: hand_velocity needs hand_path")

@@ -93,6 +93,7 @@ class Inputs(NamedTuple):
     f_dis: Lanes  # N, deterministic disturbance per axis
     f_ref: Lanes  # N, function-space force reference
     hand: Any = None  # (x_h, x_h') of the operator's hand, m and m/s (None: no operator)
+    f_ext: Any = None  # N per axis, measured external forces (lanes; None: none)
 
 
 class Sample(NamedTuple):
@@ -279,7 +280,8 @@ class Loop:
         return Inputs(
             k=jnp.arange(scenario.n_steps, dtype=jnp.int32), q_ref=q, phi_ref=fm.phi(q),
             phid_ref=fm.velocity(q, qd), phidd_ref=fm.acceleration(q, qd, qdd),
-            f_dis=_legs(scenario.f_dis, dtype), f_ref=_legs(scenario.f_ref, dtype), hand=hand)
+            f_dis=_legs(scenario.f_dis, dtype), f_ref=_legs(scenario.f_ref, dtype), hand=hand,
+            f_ext=None if scenario.f_ext is None else _legs(scenario.f_ext, dtype))
 
     def _measure(self, p: Prepared, k, q: Lanes, extra: Lanes | None = None) -> Lanes:
         """q_meas (lane tuple) of positions q at sample k: noise (when pos_noise > 0, and the
@@ -354,6 +356,8 @@ class Loop:
                 f_hand = envmod.hand_force(E["hand_stiffness"], E["hand_damping"], x.hand[0],
                                            x.hand[1], s.q[i], s.qd[i])
                 f_true = f_true[:i] + (f_true[i] + f_hand,) + f_true[i + 1:]
+        if force_external is None:
+            force_external = x.f_ext
         if force_external is not None:
             f_true = each(lambda a, b: a + b, f_true, force_external)
         roles = self.roles(len(s.q))

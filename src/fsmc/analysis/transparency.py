@@ -1,0 +1,114 @@
+"""Transparency of a bilateral pair: the hybrid matrix of the linearised loop (Hannaford 1989).
+
+A master-slave pair is a two-port between the operator and the environment. Its hybrid
+matrix relates, at each frequency,
+
+    [F_h, -v_s] = H(jw) [v_m, F_e]
+
+with ``F_h`` the operator's force on the master, ``v_m`` and ``v_s`` the master's and the
+slave's velocities and ``F_e`` the environment's force on the slave. A perfectly transparent
+pair has ``H = [[0, 1], [-1, 0]]``: the operator feels no impedance of its own in free motion
+(H11, an impedance [N s/m]), the environment's force is reflected to the hand (H12 = 1), the
+slave moves as the master (H21 = -1), and the slave yields nothing to the environment while
+the master is held (H22, an admittance [m/(N s)]).
+
+`hybrid_matrix` reads it from a `fsmc.linearize` model of the pair without its terminations
+(no operator, no environment): its inputs ``f_ext[i]`` are external forces the force sensors
+measure, in the contact force's sign, so ``F_h = -f_ext[master]`` and ``F_e = f_ext[slave]``;
+its outputs ``velocity[i]``. With the admittance ``Y`` from ``(F_h, F_e)`` to ``(v_m, v_s)``,
+``H11 = 1/Y11``, ``H12 = -Y12/Y11``, ``H21 = -Y21/Y11``, ``H22 = -det(Y)/Y11``.
+
+`transparency` measures the deviation from ideal entry by entry (H11 and H22 scaled by an
+impedance ``scale`` [N s/m] so that all four are dimensionless) and the transparency band:
+the frequencies from the lowest of the grid up to the first where an entry leaves ``tol``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from fsmc.analysis.frequency import frequency_response
+from fsmc.analysis.linear import LinearModel
+
+IDEAL = np.array([[0.0, 1.0], [-1.0, 0.0]])
+
+
+def _axis(lin: LinearModel, which, what: str) -> str:
+    names = lin.axes
+    if isinstance(which, str):
+        if which not in names:
+            raise ValueError(f"hybrid_matrix {what}={which!r} is not an axis of the model; axes "
+                             f"are {list(names)}")
+        return which
+    if isinstance(which, bool) or not isinstance(which, (int, np.integer)) or not 0 <= which < len(names):
+        raise ValueError(f"hybrid_matrix {what} must be an axis index in [0, {len(names) - 1}] or "
+                         f"a name of {list(names)}, got {which!r}")
+    return names[int(which)]
+
+
+def hybrid_matrix(lin: LinearModel, freqs, *, master=0, slave=1) -> jnp.ndarray:
+    """The hybrid matrix H (complex (..., F, 2, 2)) of a bilateral pair at ``freqs`` [Hz], from
+    a `fsmc.linearize` model of the pair without operator or environment (module docstring).
+    ``master``, ``slave``: the axes (index or name; default 0 and 1).
+
+    Example:
+        >>> m = fsmc.machines.get("bilateral")
+        >>> lin = fsmc.linearize(m.plant, m.gains, m.controller(ideal_sensor=True))
+        >>> H = fsmc.analysis.hybrid_matrix(lin, [1.0, 10.0, 100.0])
+    """
+    if not isinstance(lin, LinearModel):
+        raise ValueError(f"hybrid_matrix needs a fsmc.analysis.LinearModel, got {type(lin).__name__}")
+    if not lin.names("f_ext") or not lin.names("velocity", kind="output"):
+        raise ValueError("hybrid_matrix needs a model from fsmc.linearize (its f_ext inputs and "
+                         "velocity outputs)")
+    m, s = _axis(lin, master, "master"), _axis(lin, slave, "slave")
+    if m == s:
+        raise ValueError(f"hybrid_matrix: master and slave are the same axis {m!r}")
+    G = frequency_response(lin, freqs, inputs=(f"f_ext[{m}]", f"f_ext[{s}]"),
+                           outputs=(f"velocity[{m}]", f"velocity[{s}]"))
+    # admittance from (F_h, F_e) = (-f_ext[m], f_ext[s]) to (v_m, v_s)
+    Y11, Y12, Y21, Y22 = -G[..., 0, 0], G[..., 0, 1], -G[..., 1, 0], G[..., 1, 1]
+    H11 = 1.0 / Y11
+    H12 = -Y12 / Y11
+    H21 = -Y21 / Y11
+    H22 = -(Y11 * Y22 - Y12 * Y21) / Y11
+    return jnp.stack([jnp.stack([H11, H12], -1), jnp.stack([H21, H22], -1)], -2)
+
+
+class Transparency(NamedTuple):
+    """What `transparency` returns (arrays over the frequency grid ``freqs`` [Hz])."""
+
+    freqs: np.ndarray  # (F,) Hz
+    H: np.ndarray  # (F, 2, 2) complex
+    deviation: np.ndarray  # (F, 2, 2) |H - ideal|, H11 / scale and H22 * scale
+    band: float  # Hz, the top of the transparency band (0: not transparent at the lowest)
+    max_deviation: float  # the largest scaled deviation of any entry within ``band_limit``
+
+
+def transparency(lin: LinearModel, freqs, *, tol: float = 0.1, scale: float = 10.0,
+                 band_limit: float | None = None, master=0, slave=1) -> Transparency:
+    """The hybrid matrix over ``freqs`` [Hz] (ascending), its deviation from ideal and the
+    transparency band: the top frequency up to which every entry stays within ``tol`` of
+    ideal (``|H11| / scale``, ``|H12 - 1|``, ``|H21 + 1|``, ``|H22| scale``, ``scale`` in
+    N s/m). ``max_deviation``: the largest of them up to ``band_limit`` [Hz] (default the whole
+    grid)."""
+    f = np.asarray(freqs, dtype=float)
+    if f.ndim != 1 or f.size < 1 or not np.all(np.isfinite(f)) or np.any(f <= 0) or np.any(np.diff(f) <= 0):
+        raise ValueError("transparency freqs must be positive, finite and ascending [Hz]")
+    for name, v in (("tol", tol), ("scale", scale)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v > 0):
+            raise ValueError(f"transparency {name} must be a positive number, got {v!r}")
+    H = np.asarray(hybrid_matrix(lin, f, master=master, slave=slave))
+    if H.ndim != 3:
+        raise ValueError("transparency takes one model, not a batch; map over the batch")
+    dev = np.abs(H - IDEAL)
+    dev[:, 0, 0] /= scale
+    dev[:, 1, 1] *= scale
+    worst = dev.reshape(len(f), 4).max(axis=1)
+    bad = np.nonzero(~(worst <= tol))[0]
+    band = float(f[-1]) if bad.size == 0 else (0.0 if bad[0] == 0 else float(f[bad[0] - 1]))
+    within = f <= (f[-1] if band_limit is None else float(band_limit))
+    return Transparency(f, H, dev, band, float(worst[within].max()) if within.any() else float("nan"))

@@ -1,0 +1,201 @@
+"""Physics of bilateral control (SPEC section 10) against closed forms and simulation.
+
+- Free motion with ideal sensors: the slave follows the master, and the differential mode's
+  poles are those of eq. 7's loop sampled with a zero-order hold (a closed form below); the
+  common mode (the force coordinate) has its velocity pole at ``log(1 - D dt) / dt``.
+- The hybrid matrix of the linearised pair (`fsmc.analysis.hybrid_matrix`) satisfies
+  ``[F_h, -v_s] = H [v_m, F_e]`` on simulated steady-state sine responses (measured external
+  forces on both axes, `Scenario.f_ext`) to 1e-6, and tends to ideal ``[[0, 1], [-1, 0]]`` at
+  low frequency, its H11 to the virtual mass ``2 Q / K_f`` of ideal sliding.
+- Against a wall the operator's force converges to the environment's (action and reaction);
+  the force loop's poles of the linearised pair between hand and wall approach ideal
+  sliding's ``s^2 + (k Gamma / 2Q) s + k K_f / 2Q`` (k the hand's and the wall's stiffness).
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+import fsmc
+from fsmc.machines import bilateral
+
+DT = 1e-4
+
+
+@pytest.fixture(scope="module")
+def machine():
+    return fsmc.machines.get("bilateral")
+
+
+def linear_plant(m):
+    """The pair without Coulomb friction and far from the force limit: a linear loop."""
+    return m.plant.replace(coulomb=0.0, force_limit=1e6)
+
+
+def test_the_machine_is_in_the_catalogue(machine):
+    assert "bilateral" in fsmc.machines.names()
+    assert machine.n == 2 and machine.roles == ("motion", "force")
+    assert np.allclose(np.asarray(machine.function_map.matrix), [[1, -1], [1, 1]])
+    ctrl = machine.controller()
+    assert ctrl.roles == ("motion", "force")
+
+
+def zoh_error_poles(C, D, Q, dt):
+    """Eq. 7's loop on a double integrator sampled with a zero-order hold: e' = v, v' = u,
+    u = -(C v + D (C e + Q v)) / Q held over the sample; continuous equivalents log(z)/dt."""
+    a, b = C * D / Q, C / Q + D
+    A = np.array([[1 - dt**2 / 2 * a, dt - dt**2 / 2 * b], [-dt * a, 1 - dt * b]])
+    return np.sort(np.log(np.linalg.eigvals(A).astype(complex)).real / dt)
+
+
+@pytest.mark.parametrize("C,D", [(300.0, 1000.0), (40.0, 120.0)])
+def test_free_motion_error_poles_are_where_eq7_puts_them(machine, C, D):
+    plant = machine.plant.replace(coulomb=0.0, viscous=0.0)
+    gains = machine.gains.replace(C=[C, C], D=[D, D])
+    lin = fsmc.linearize(plant, gains, machine.controller(ideal_sensor=True, estimator="none"))
+    s = np.asarray(fsmc.analysis.poles(lin).s)
+    s = np.sort(s[np.isfinite(s)].real)
+    want = np.concatenate([zoh_error_poles(C, D, 1.0, DT), [np.log(1 - D * DT) / DT]])
+    # the differential mode's two poles, the common mode's velocity pole, and the common
+    # mode's free position and force integral at 0
+    nonzero = s[np.abs(s) > 1e-6]
+    assert len(nonzero) == 3 and np.sum(np.abs(s) <= 1e-6) == 2
+    np.testing.assert_allclose(nonzero, np.sort(want), rtol=1e-9)
+
+
+def test_in_free_motion_the_slave_follows_the_master(machine):
+    sc = bilateral.exploration(horizon=0.5, amplitude=0.01, frequency=2.0)
+    traj = fsmc.simulate(machine.plant, machine.gains, sc, operator=machine.operator,
+                         controller=machine.controller(ideal_sensor=True))
+    q = np.asarray(traj.q)
+    assert not bool(traj.diverged)
+    stroke = np.ptp(q[:, 0])
+    assert stroke > 2e-3  # the hand moves the pair by millimetres
+    assert np.abs(q[:, 0] - q[:, 1]).max() < 1e-3 * stroke
+
+
+@pytest.fixture(scope="module")
+def pair_models(machine):
+    plant = linear_plant(machine)
+    out = {}
+    for ideal in (True, False):
+        pl = plant if ideal else plant.replace(quantum=0.0)
+        ctrl = machine.controller(ideal_sensor=ideal)
+        out[ideal] = (pl, ctrl, fsmc.linearize(pl, machine.gains, ctrl))
+    return out
+
+
+def phasor(t, y, w, window):
+    """The complex amplitude of y at w over the window (a constant fitted beside it: the free
+    common mode keeps the velocity its start gave it)."""
+    X = np.stack([np.ones(window.sum()), np.cos(w * t[window]), np.sin(w * t[window])], 1)
+    c = np.linalg.lstsq(X, y[window], rcond=None)[0]
+    return c[1] - 1j * c[2]
+
+
+@pytest.mark.parametrize("ideal", [True, False], ids=["ideal_sensor", "filtered_sensor"])
+def test_hybrid_matrix_matches_simulated_sine_responses(machine, pair_models, ideal):
+    pl, ctrl, lin = pair_models[ideal]
+    N = 4000
+    t = np.arange(N) * DT
+    window = t >= 0.2  # a whole number of periods of every frequency below
+    for f in (10.0, 50.0, 200.0):
+        H = np.asarray(fsmc.analysis.hybrid_matrix(lin, [f]))[0]
+        w = 2 * np.pi * f
+        for amp in ((1.0, 0.3 + 0.5j), (0.2, -1.0 + 0.2j)):  # two independent excitations
+            F = np.array(amp)
+            f_ext = np.real(np.exp(1j * w * t)[:, None] * F[None, :])
+            z = np.zeros((N, 2))
+            sc = fsmc.Scenario.from_arrays(DT, z, z, z, z, f_ext=f_ext)
+            traj = fsmc.simulate(pl, machine.gains, sc, controller=ctrl)
+            qd = np.asarray(traj.qd)
+            v_m, v_s = phasor(t, qd[:, 0], w, window), phasor(t, qd[:, 1], w, window)
+            # the measured forces are the external ones: F_h = -f_ext[0], F_e = f_ext[1]
+            np.testing.assert_allclose(np.asarray(traj.f_env), f_ext, rtol=0, atol=1e-15)
+            lhs = np.array([-F[0], -v_s])
+            rhs = H @ np.array([v_m, F[1]])
+            np.testing.assert_allclose(rhs, lhs, rtol=1e-6)
+
+
+def test_hybrid_matrix_is_ideal_at_low_frequency(machine, pair_models):
+    _, _, lin = pair_models[True]
+    f = np.array([1e-3, 1e-2, 0.1])
+    H = np.asarray(fsmc.analysis.hybrid_matrix(lin, f, master="0", slave=1))
+    np.testing.assert_allclose(H[:, 0, 1], 1.0, atol=1e-4)
+    np.testing.assert_allclose(H[:, 1, 0], -1.0, atol=1e-4)
+    assert np.abs(H[:, 1, 1]).max() < 1e-4  # m/(N s): the held master holds the slave
+    # H11 -> j w m_v, m_v = 2 Q / K_f of ideal sliding (bilateral.virtual_impedance)
+    _, m_v = bilateral.virtual_impedance(machine.gains, 2 * np.pi * f)
+    np.testing.assert_allclose(H[:, 0, 0].imag / (2 * np.pi * f), m_v, rtol=1e-3)
+    rep = fsmc.analysis.transparency(lin, np.geomspace(1e-3, 100.0, 60), tol=0.1, scale=10.0)
+    # the band ends where the virtual mass's impedance reaches 1 N s/m: w m_v = 1
+    assert rep.band <= 1 / (2 * np.pi * m_v) * 1.05
+    assert rep.band >= 1 / (2 * np.pi * m_v) * 0.8
+
+
+@pytest.mark.parametrize("k_e", [bilateral.SOFT_WALL, bilateral.STIFF_WALL], ids=["soft", "stiff"])
+def test_against_a_wall_the_forces_meet(machine, k_e):
+    """Action and reaction: the operator's force converges to the environment's, and the
+    force loop's poles of the linearised pair between hand and wall approach ideal sliding's."""
+    sc = bilateral.push(horizon=1.5)
+    env = bilateral.wall(k_e)
+    traj = fsmc.simulate(machine.plant, machine.gains, sc, operator=machine.operator,
+                         environment=env, controller=machine.controller(ideal_sensor=True))
+    f = np.asarray(traj.f_env)
+    F_h, F_e = -f[:, 0], f[:, 1]
+    assert F_e[-1] > 1.0  # pressing the wall by newtons
+    assert abs(F_h[-1] - F_e[-1]) < 1e-3 * F_e[-1]
+    # the linearised pair in contact, the hand pressing it at the simulation's end point:
+    # stable, and its force-loop poles those of ideal sliding to within the order of the
+    # singular perturbation, |p| / min(D, g) (the reaching law and the observer are not
+    # infinitely fast), for the start gains and force gains 10 times lower
+    plant = linear_plant(machine)
+    x_c = float(np.asarray(traj.q)[-1].mean())
+    k_h, b_h = float(machine.operator.stiffness), float(machine.operator.damping)
+    hand = x_c + k_e * (x_c - bilateral.WALL_POSITION) / k_h
+    at = fsmc.analysis.OperatingPoint(q_ref=x_c, hand=hand)
+    for scale in (1.0, 0.1):
+        gains = machine.gains.replace(Gamma=np.asarray(machine.gains.Gamma) * scale,
+                                      K_f=np.asarray(machine.gains.K_f) * scale)
+        lin = fsmc.linearize(plant, gains, machine.controller(ideal_sensor=True),
+                             environment=env, operator=machine.operator, at=at)
+        s = np.asarray(fsmc.analysis.poles(lin).s)
+        s = s[np.isfinite(s)]
+        assert np.all(s.real < 0)
+        want = bilateral.force_poles(gains, k_h + k_e, b_h + bilateral.WALL_DAMPING)
+        fast = min(float(np.min(gains.D)), float(np.min(gains.g)))
+        for p in want:
+            nearest = s[np.argmin(np.abs(s - p))]
+            assert abs(nearest - p) < abs(p) * abs(p) / fast, (scale, nearest, p)
+
+
+def test_a_force_role_without_a_force_loop_is_refused(machine):
+    gains = machine.gains.replace(Gamma=[0.0, 0.0], K_f=[0.0, 0.0])
+    with pytest.raises(ValueError, match=r"roles\[1\].*coordinate 2.*Gamma\[1\]"):
+        fsmc.simulate(machine.plant, gains, machine.scenario, controller=machine.controller())
+    with pytest.raises(ValueError, match=r"Controller.roles\[0\].*'speed'"):
+        fsmc.Controller(roles=("speed", "force"))
+    with pytest.raises(ValueError, match=r"roles has 3 entries.*n = 2"):
+        fsmc.simulate(machine.plant, machine.gains, machine.scenario,
+                      controller=machine.controller(roles=("motion", "force", "force")))
+    with pytest.raises(ValueError, match=r"Operator.axis is 5"):
+        fsmc.simulate(machine.plant, machine.gains, machine.scenario,
+                      operator=fsmc.Operator.create(100.0, axis=5))
+    with pytest.raises(ValueError, match=r"Operator.stiffness"):
+        fsmc.Operator.create(stiffness=-1.0)
+    with pytest.raises(ValueError, match=r"hand_path must have shape \(10,\)"):
+        z = np.zeros((10, 2))
+        fsmc.Scenario.from_arrays(DT, z, z, z, z, hand_path=np.zeros(9))
+    with pytest.raises(ValueError, match=r"hand_path must be finite; sample 3"):
+        z = np.zeros((10, 2))
+        fsmc.Scenario.from_arrays(DT, z, z, z, z, hand_path=np.r_[0, 0, 0, np.nan, np.zeros(6)])
+
+
+def test_hand_velocity_defaults_to_central_differences():
+    t = np.arange(200) * DT
+    x = 1e-3 * np.sin(2 * np.pi * 5 * t)
+    z = np.zeros((200, 2))
+    sc = fsmc.Scenario.from_arrays(DT, z, z, z, z, hand_path=x)
+    np.testing.assert_allclose(np.asarray(sc.hand_velocity), np.gradient(x, DT, edge_order=2))
