@@ -19,8 +19,8 @@ SIX_AXIS = Path(__file__).resolve().parents[1] / "tuning" / "six_axis.toml"
 
 
 def test_catalogue_lists_and_refuses_by_name():
-    assert fsmc.machines.names() == ("paper", "single_axis", "gantry", "stewart")
-    with pytest.raises(ValueError, match=r"no machine 'hexapod'.*paper, single_axis, gantry, stewart"):
+    assert fsmc.machines.names() == ("paper", "single_axis", "gantry", "stewart", "bilateral")
+    with pytest.raises(ValueError, match=r"no machine 'hexapod'.*paper, single_axis, gantry, stewart, bilateral"):
         fsmc.machines.get("hexapod")
 
 

@@ -224,6 +224,8 @@ def _run_machines(args) -> int:
         print(f"{name} (n = {m.n})")
         print(f"  axes:        {', '.join(a.label for a in m.axes)}")
         print(f"  coordinates: {', '.join(c.label for c in m.coordinates)}")
+        if m.roles is not None:
+            print(f"  roles:       {', '.join(m.roles)}")
         print(f"  source:      {m.source}")
     return 0
 
