@@ -199,3 +199,59 @@ def test_hand_velocity_defaults_to_central_differences():
     z = np.zeros((200, 2))
     sc = fsmc.Scenario.from_arrays(DT, z, z, z, z, hand_path=x)
     np.testing.assert_allclose(np.asarray(sc.hand_velocity), np.gradient(x, DT, edge_order=2))
+
+
+def test_the_operator_feels_the_virtual_mass_in_free_motion(machine):
+    """A slow free exploration: least squares of F_h = m a + b v on the simulated run gives
+    ideal sliding's 2 Q / K_f (the DOB and the reaching law make the pair's own 1.1 kg and its
+    friction disappear)."""
+    sc = bilateral.exploration(horizon=1.0, amplitude=0.01, frequency=0.5)
+    for gains in (machine.gains, machine.gains.replace(K_f=[0.0, 10.0])):
+        traj = fsmc.simulate(machine.plant, gains, sc, operator=machine.operator,
+                             controller=machine.controller(ideal_sensor=True))
+        m_fit, _ = fsmc.analysis.virtual_mass(traj, start=2000)
+        _, m_v = bilateral.virtual_impedance(gains, [1.0])
+        assert abs(m_fit - m_v) < 0.02 * m_v, (m_fit, m_v)
+
+
+def test_metrics_follow_the_roles(machine):
+    """evaluate's errors cover the motion coordinates and its force error the force
+    coordinates, as fsmc.metrics with the controller's roles; the bilateral pair's are the
+    position error x1 - x2 and F_h - F_e."""
+    sc = bilateral.push(horizon=0.6)
+    env = bilateral.wall(bilateral.SOFT_WALL)
+    ctrl = machine.controller()
+    kw = dict(controller=ctrl, operator=machine.operator, environment=env)
+    traj = fsmc.simulate(machine.plant, machine.gains, sc, **kw)
+    got = fsmc.evaluate(machine.plant, machine.gains, sc,
+                        metrics=("rms_error", "max_error", "force_error"), **kw)
+    pm = fsmc.analysis.pair_metrics(traj)
+    np.testing.assert_allclose(float(got["rms_error"]), pm["position_error_rms"], rtol=1e-9)
+    np.testing.assert_allclose(float(got["max_error"]), pm["position_error_max"], rtol=1e-9)
+    np.testing.assert_allclose(float(got["force_error"]), pm["force_error_rms"], rtol=1e-9)
+    np.testing.assert_allclose(float(fsmc.metrics.rms_error(traj, roles=ctrl.roles)),
+                               pm["position_error_rms"], rtol=1e-12)
+    f_ref = np.zeros_like(np.asarray(traj.q))
+    np.testing.assert_allclose(
+        float(fsmc.metrics.force_error(traj, f_ref, machine.function_map, roles=ctrl.roles)),
+        pm["force_error_rms"], rtol=1e-12)
+    assert pm["contact_fraction"] > 0.2 and pm["force_error_contact_rms"] > 0
+
+
+def test_a_shared_gain_keeps_its_zeros():
+    """The pair's force gains are zero on its motion coordinate: tuned shared, one factor
+    scales the positive entry and the zero stays zero (and its gradient is finite)."""
+    from fsmc.tuning.space import Space
+
+    g0 = bilateral.gains()
+    sp = Space.of(g0, ("Gamma", "K_f"))
+    g = sp.gains(np.array([1.0, 0.25]))
+    np.testing.assert_allclose(np.asarray(g.Gamma), [0.0, 0.02 * 10.0], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(g.K_f), [0.0, 4.0 * 10 ** -0.5], rtol=1e-12)
+    np.testing.assert_allclose(sp.point(g), [1.0, 0.25], rtol=1e-12)
+    grad = jax.grad(lambda u: sp.gains(u).K_f.sum())(np.array([0.5, 0.5]))
+    assert np.all(np.isfinite(np.asarray(grad)))
+    with pytest.raises(ValueError, match=r"gains0.Gamma .* one value > 0"):
+        Space.of(g0.replace(Gamma=[0.0, 0.0]), ("Gamma",))
+    with pytest.raises(ValueError, match=r"gains0.Gamma .* must be positive"):
+        Space.of(g0, {"Gamma": "per_coordinate"})

@@ -46,7 +46,9 @@ from fsmc.analysis.robustness import (
     DelayMargin, DiskMargins, SigmaPeaks, delay_margin, disk_margins, input_loop,
     input_sensitivity, sigma_peaks, worst_case,
 )
-from fsmc.analysis.transparency import Transparency, hybrid_matrix, transparency
+from fsmc.analysis.transparency import (
+    Transparency, hybrid_matrix, pair_metrics, transparency, virtual_mass,
+)
 from fsmc.analysis.margins import LoopReport, Margins, loop_report, margins, siso_margins, siso_report
 from fsmc.analysis.linear import (
     LinearModel, OperatingPoint, axis_labels, axis_names, coordinate_names, io_names,
@@ -65,5 +67,5 @@ __all__ = [
     "compare",
     "DelayMargin", "DiskMargins", "SigmaPeaks", "delay_margin", "disk_margins", "input_loop",
     "input_sensitivity", "sigma_peaks", "worst_case",
-    "Transparency", "hybrid_matrix", "transparency",
+    "Transparency", "hybrid_matrix", "pair_metrics", "transparency", "virtual_mass",
 ]

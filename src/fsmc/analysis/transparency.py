@@ -112,3 +112,38 @@ def transparency(lin: LinearModel, freqs, *, tol: float = 0.1, scale: float = 10
     band = float(f[-1]) if bad.size == 0 else (0.0 if bad[0] == 0 else float(f[bad[0] - 1]))
     within = f <= (f[-1] if band_limit is None else float(band_limit))
     return Transparency(f, H, dev, band, float(worst[within].max()) if within.any() else float("nan"))
+
+
+def pair_metrics(traj, *, master: int = 0, slave: int = 1, contact_force: float = 0.05) -> dict:
+    """What a teleoperation engineer reads off a run of a bilateral pair (a `fsmc.Trajectory`
+    of `fsmc.simulate` with an operator): the position error ``x_m - x_s`` (RMS and peak [m]),
+    the force error ``F_h - F_e`` (RMS overall and in contact, where the slave's environment
+    pushes with more than ``contact_force`` [N]), and the final forces. ``F_h = -f_env[master]``
+    (the hand's force on the master), ``F_e = f_env[slave]``."""
+    q = np.asarray(traj.q)
+    f = np.asarray(traj.f_env)
+    e = q[:, master] - q[:, slave]
+    F_h, F_e = -f[:, master], f[:, slave]
+    d = F_h - F_e
+    touch = F_e > contact_force
+    return {"position_error_rms": float(np.sqrt(np.mean(e**2))),
+            "position_error_max": float(np.abs(e).max()),
+            "force_error_rms": float(np.sqrt(np.mean(d**2))),
+            "force_error_contact_rms": float(np.sqrt(np.mean(d[touch] ** 2))) if touch.any() else float("nan"),
+            "contact_fraction": float(touch.mean()),
+            "F_h_final": float(F_h[-1]), "F_e_final": float(F_e[-1]),
+            "diverged": bool(traj.diverged)}
+
+
+def virtual_mass(traj, *, master: int = 0, start: int = 0) -> tuple[float, float]:
+    """The mass [kg] and damping [N s/m] the operator feels in free motion, fitted by least
+    squares to ``F_h = m a + b v`` over samples ``start..`` of a run (the master's velocity
+    ``v`` and its central-difference acceleration ``a``; ``F_h = -f_env[master]``)."""
+    t = np.asarray(traj.t)
+    v = np.asarray(traj.qd)[:, master]
+    F_h = -np.asarray(traj.f_env)[:, master]
+    dt = float(t[1] - t[0])
+    a = np.gradient(v, dt)
+    X = np.stack([a, v], 1)[start + 1:-1]
+    m, b = np.linalg.lstsq(X, F_h[start + 1:-1], rcond=None)[0]
+    return float(m), float(b)

@@ -33,25 +33,37 @@ UNITS = {"rms_error": "m", "max_error": "m", "rms_force": "N", "chattering": "N/
          "force_error": "N"}
 
 
-def _accumulator(metrics: tuple[str, ...], fm, n_axes: int, shape, dtype):
-    """Initial sums and the fold ``observe(acc, sample, x)`` for ``metrics``."""
-    zeros = lambda: lane_zeros(n_axes, shape, dtype)
+def role_indices(roles, n: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """The coordinates the error metrics and the force error cover: the ``"motion"`` and the
+    ``"force"`` coordinates of ``roles`` (each all n when there is none of that role)."""
+    roles = ("motion",) * n if roles is None else tuple(roles)
+    motion = tuple(c for c, r in enumerate(roles) if r == "motion") or tuple(range(n))
+    force = tuple(c for c, r in enumerate(roles) if r == "force") or tuple(range(n))
+    return motion, force
+
+
+def _accumulator(metrics: tuple[str, ...], fm, n_axes: int, shape, dtype, roles=None):
+    """Initial sums and the fold ``observe(acc, sample, x)`` for ``metrics``: the errors over
+    the motion coordinates, the force error over the force coordinates (`role_indices`)."""
+    motion, force = role_indices(roles, n_axes)
+    pick = lambda lanes, idx: tuple(lanes[c] for c in idx)
+    zeros = lambda m=n_axes: lane_zeros(m, shape, dtype)
     acc0 = {}
     if "rms_error" in metrics:
-        acc0["e2"] = zeros()
+        acc0["e2"] = zeros(len(motion))
     if "max_error" in metrics:
-        acc0["e_max"] = zeros()
+        acc0["e_max"] = zeros(len(motion))
     if "rms_force" in metrics:
         acc0["f2"] = zeros()
     if "chattering" in metrics:
         acc0["df"], acc0["f_last"] = zeros(), zeros()
     if "force_error" in metrics:
-        acc0["ferr2"] = zeros()
+        acc0["ferr2"] = zeros(len(force))
 
     def observe(acc, s, x):
         out = {}
         if "e2" in acc or "e_max" in acc:  # sample k: the true state before the update
-            e = each(lambda a, b: a - b, fm.phi(s.q), x.phi_ref)
+            e = pick(each(lambda a, b: a - b, fm.phi(s.q), x.phi_ref), motion)
             if "e2" in acc:
                 out["e2"] = each(lambda a, v: a + v * v, acc["e2"], e)
             if "e_max" in acc:
@@ -63,7 +75,7 @@ def _accumulator(metrics: tuple[str, ...], fm, n_axes: int, shape, dtype):
                              acc["df"], s.force, acc["f_last"])
             out["f_last"] = s.force
         if "ferr2" in acc:
-            ferr = each(lambda a, b: a - b, fm.to_function(s.q, s.f_env), x.f_ref)
+            ferr = pick(each(lambda a, b: a - b, fm.to_function(s.q, s.f_env), x.f_ref), force)
             out["ferr2"] = each(lambda a, v: a + v * v, acc["ferr2"], ferr)
         return out, None
 
@@ -71,10 +83,10 @@ def _accumulator(metrics: tuple[str, ...], fm, n_axes: int, shape, dtype):
 
 
 def _finish(acc: dict, n: int, n_axes: int) -> dict:
-    """Means over the n samples and the n_axes axes or coordinates."""
+    """Means over the n samples and the n_axes axes or the coordinates each metric covers."""
     out = {}
     if "e2" in acc:
-        out["rms_error"] = jnp.sqrt(total(acc["e2"]) / (n_axes * n))
+        out["rms_error"] = jnp.sqrt(total(acc["e2"]) / (len(acc["e2"]) * n))
     if "e_max" in acc:
         out["max_error"] = functools.reduce(jnp.maximum, acc["e_max"])
     if "f2" in acc:
@@ -82,7 +94,7 @@ def _finish(acc: dict, n: int, n_axes: int) -> dict:
     if "df" in acc:
         out["chattering"] = total(acc["df"]) / (n_axes * max(n - 1, 1))
     if "ferr2" in acc:
-        out["force_error"] = jnp.sqrt(total(acc["ferr2"]) / (n_axes * n))
+        out["force_error"] = jnp.sqrt(total(acc["ferr2"]) / (len(acc["ferr2"]) * n))
     return out
 
 
@@ -105,7 +117,7 @@ def rollout_metrics(plant: Plant, gains: Gains, scenario: Scenario, key: jax.Arr
     n = scenario.n_steps
     n_axes = len(state0.q)
     acc0, observe = _accumulator(metrics, controller.function_map, n_axes, p.shape,
-                                 state0.q[0].dtype)
+                                 state0.q[0].dtype, controller.roles)
     seg = default_segment(n) if segment is None else int(segment)
     _, diverged, acc, _ = rollout(loop, p, state0, xs, observe, acc0, segment=seg)
     out = {m: jnp.where(diverged, jnp.inf, v) for m, v in _finish(acc, n, n_axes).items()}
@@ -139,7 +151,9 @@ def evaluate(plant: Plant, gains: Gains, scenario: Scenario, *,
 
     Returns a dict metric name -> scalar, plus ``"diverged"`` and ``"invalid"`` (bools).
     Metrics: ``rms_error`` and ``max_error`` [m] (function space, true state), ``rms_force``
-    [N], ``chattering`` [N/sample], ``force_error`` [N] (RMS of ``J f_env - f_ref``). A run
+    [N], ``chattering`` [N/sample], ``force_error`` [N] (RMS of ``J f_env - f_ref``). With
+    `fsmc.Controller.roles` the errors cover the motion coordinates and the force error the
+    force coordinates (a bilateral pair: the position error ``x1 - x2`` and ``F_h - F_e``). A run
     that diverged, or whose (traced) values break their rules, scores ``inf`` in every
     metric. ``segment`` sets the checkpointed scan segment (default ~sqrt(N)).
 

@@ -24,9 +24,20 @@ def tracking_error(traj: Trajectory) -> jax.Array:
     return traj.phi - traj.phi_ref
 
 
-def rms_error(traj: Trajectory) -> jax.Array:
-    """RMS over time and the n function coordinates."""
-    return jnp.sqrt(jnp.mean(tracking_error(traj) ** 2))
+def _select(x, roles, role: str):
+    """The columns of x (..., N, n) with ``role`` (all when ``roles`` is None or has none)."""
+    if roles is None:
+        return x
+    from fsmc.rollout.evaluation import role_indices
+
+    motion, force = role_indices(roles, x.shape[-1])
+    return x[..., list(motion if role == "motion" else force)]
+
+
+def rms_error(traj: Trajectory, roles=None) -> jax.Array:
+    """RMS over time and the n function coordinates (with ``roles``, a controller's
+    `fsmc.Controller.roles`: over its motion coordinates)."""
+    return jnp.sqrt(jnp.mean(_select(tracking_error(traj), roles, "motion") ** 2))
 
 
 def rms_error_per_coordinate(traj: Trajectory) -> jax.Array:
@@ -34,9 +45,10 @@ def rms_error_per_coordinate(traj: Trajectory) -> jax.Array:
     return jnp.sqrt(jnp.mean(tracking_error(traj) ** 2, axis=-2))
 
 
-def max_error(traj: Trajectory) -> jax.Array:
-    """Largest absolute function-space error over time and coordinates [m]."""
-    return jnp.max(jnp.abs(tracking_error(traj)))
+def max_error(traj: Trajectory, roles=None) -> jax.Array:
+    """Largest absolute function-space error over time and coordinates [m] (with ``roles``:
+    the motion coordinates)."""
+    return jnp.max(jnp.abs(_select(tracking_error(traj), roles, "motion")))
 
 
 def max_error_per_coordinate(traj: Trajectory) -> jax.Array:
@@ -80,12 +92,13 @@ def summary(traj: Trajectory, coordinates: tuple[str, ...] | None = None) -> dic
     return out
 
 
-def force_error(traj: Trajectory, f_ref: jax.Array, function_map=None) -> jax.Array:
+def force_error(traj: Trajectory, f_ref: jax.Array, function_map=None, roles=None) -> jax.Array:
     """RMS of the function-space contact force ``J f_env`` minus ``f_ref`` ((N, n)) [N]
-    (``function_map`` default: eq. 26, the paper's machine)."""
+    (``function_map`` default: eq. 26, the paper's machine; with ``roles``: over the force
+    coordinates, for a bilateral pair the RMS of ``F_h - F_e``)."""
     from fsmc.model.function_map import PAPER_MAP
 
     fm = PAPER_MAP if function_map is None else function_map
     fm.check_size(traj.q.shape[-1], "the trajectory")
     f_phi = jax.vmap(fm.to_function)(traj.q, traj.f_env)
-    return jnp.sqrt(jnp.mean((f_phi - f_ref) ** 2))
+    return jnp.sqrt(jnp.mean(_select(f_phi - f_ref, roles, "force") ** 2))

@@ -86,7 +86,11 @@ class Space:
             v = np.asarray(getattr(gains0, p), dtype=float)
             if p == "alpha" and np.any((v <= 0) | (v >= 1)):
                 raise ValueError(f"params: gains0.alpha = {v} must lie in (0, 1) to be tuned")
-            if p != "alpha" and np.any(v <= 0):
+            if p != "alpha" and mode == "shared" and (np.any(v < 0) or not np.any(v > 0)):
+                raise ValueError(f"params: gains0.{p} = {v} must be >= 0 with one value > 0 to "
+                                 "be tuned shared (log scale: one factor scales the positive "
+                                 "values, zeros stay zero); start from a small positive value")
+            if p != "alpha" and mode != "shared" and np.any(v <= 0):
                 raise ValueError(f"params: gains0.{p} = {v} must be positive to be tuned (log "
                                  "scale); start from a small positive value")
         return cls(gains0, items)
@@ -122,15 +126,20 @@ class Space:
         """Gains of one point ``u`` (d,), jit/vmap-able (vmap for a batch), around ``gains0``
         (default: the space's; pass it as a traced argument to share one compiled function
         between start gains). A shared gain scales its n start values by one factor
-        (their ratios are kept)."""
+        (their ratios are kept; a zero stays zero: a bilateral pair's force gains, zero on
+        its motion coordinate)."""
         g0 = self.gains0 if gains0 is None else gains0
         u = jnp.asarray(u)
         fields, i = {}, 0
         dtype = jnp.asarray(g0.C).dtype
         for (p, _), w in zip(self.params, self.widths):
-            start = to_unconstrained(p, jnp.asarray(getattr(g0, p), dtype))
-            x = start + (2.0 * u[i:i + w] - 1.0) * self._half(p)
-            fields[p] = from_unconstrained(p, x).astype(dtype)
+            v0 = jnp.asarray(getattr(g0, p), dtype)
+            if p == "alpha":
+                start = to_unconstrained(p, v0)
+                x = start + (2.0 * u[i:i + w] - 1.0) * self._half(p)
+                fields[p] = from_unconstrained(p, x).astype(dtype)
+            else:  # v0 * exp(offset): zeros stay zero, with finite gradients
+                fields[p] = (v0 * jnp.exp((2.0 * u[i:i + w] - 1.0) * self._half(p))).astype(dtype)
             i += w
         return g0.replace(**fields)
 
@@ -139,8 +148,11 @@ class Space:
         lie outside [0, 1] when the gains are outside the box."""
         u = []
         for (p, m), w in zip(self.params, self.widths):
-            off = _np_unconstrained(p, getattr(gains, p)) - self._start(p)
-            off = off if m == "per_coordinate" else np.array([np.mean(off)])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                off = _np_unconstrained(p, getattr(gains, p)) - self._start(p)
+            if m != "per_coordinate":  # the coordinates with a positive start value
+                live = np.asarray(getattr(self.gains0, p), dtype=float) > 0
+                off = np.array([np.mean(off[live] if p != "alpha" else off)])
             u += list(0.5 + 0.5 * off / self._half(p))
         return np.asarray(u)
 
