@@ -255,3 +255,43 @@ def test_a_shared_gain_keeps_its_zeros():
         Space.of(g0.replace(Gamma=[0.0, 0.0]), ("Gamma",))
     with pytest.raises(ValueError, match=r"gains0.Gamma .* must be positive"):
         Space.of(g0, {"Gamma": "per_coordinate"})
+
+
+def test_the_shipped_bilateral_study_describes_the_pair_at_its_wall(tmp_path):
+    from fsmc.studies import study
+
+    st = study.load("bilateral")  # shipped in the package, found by name
+    assert st.controller().roles == ("motion", "force")
+    env = st.environment()
+    assert env.operator is not None and float(env.operator.stiffness) == 400.0
+    sc = st.scenario()
+    assert sc.hand_path is not None and float(np.max(sc.hand_path)) == pytest.approx(0.02)
+    np.testing.assert_array_equal(np.asarray(sc.q_ref), 0.0)  # zero references with a hand
+    assert st.values["tune"]["objective"] == "force_error"
+    # a study of its own: another hand (a CSV path), another operator, roles given
+    t = np.arange(3000) * DT
+    path = tmp_path / "hand.csv"
+    np.savetxt(path, np.stack([t, 5e-3 * np.sin(2 * np.pi * 2 * t)], 1), delimiter=",",
+               header="t,hand_path", comments="")
+    src = tmp_path / "s.toml"
+    src.write_text('[machine]\nname = "bilateral"\n[controller]\nroles = ["motion", "force"]\n'
+                   '[operator]\nstiffness = 250.0\n[scenario]\nhorizon = 0.3\n'
+                   '[scenario.hand]\nkind = "file"\npath = "hand.csv"\n')
+    st2 = study.load(src)
+    assert float(st2.environment().operator.stiffness) == 250.0
+    assert float(st2.environment().operator.damping) == 8.0  # the machine's, kept
+    np.testing.assert_allclose(np.asarray(st2.scenario().hand_path), 5e-3 * np.sin(4 * np.pi * t))
+    traj = fsmc.simulate(st2.plant(), st2.gains0(), st2.scenario(), controller=st2.controller(),
+                         environment=st2.environment())
+    assert np.ptp(np.asarray(traj.q)[:, 1]) > 5e-3  # the slave follows the hand's sine
+    for text, match in (
+            ('[operator]\nstiff = 1.0\n', r"unknown key operator.stiff"),
+            ('[controller]\nroles = ["motion"]\n', r"controller.roles must be a list of 2"),
+            ('[scenario.hand]\nkind = "file"\npath = "t.csv"\n', r"no hand_path column"),
+            ('[scenario.hand]\nkind = "wave"\n', r"scenario.hand.kind must be one of")):
+        (tmp_path / "t.csv").write_text("t,x\n0,0\n0.0001,0\n")
+        bad = tmp_path / "bad.toml"
+        bad.write_text('[machine]\nname = "bilateral"\n[scenario]\nhorizon = 0.3\n' + text
+                       if "scenario" in text else '[machine]\nname = "bilateral"\n' + text)
+        with pytest.raises(ValueError, match=match):
+            study.load(bad)

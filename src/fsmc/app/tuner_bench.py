@@ -46,7 +46,9 @@ def study_path(name: str):
         return DEFAULT_STUDY
     p = BENCH_DIR / f"{name}.toml"
     if not p.is_file():
-        p = Path(name)
+        from fsmc.studies.study import shipped
+
+        p = shipped(name)
     if not p.is_file():
         known = ("paper",) + tuple(sorted(q.stem for q in BENCH_DIR.glob("*.toml")))
         raise ValueError(f"unknown benchmark study {name!r}; choose from {known} or give a file")

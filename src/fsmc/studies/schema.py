@@ -25,6 +25,7 @@ number of axes. Paths are relative to the study file.
 
     [controller]               # any fsmc.Controller option
     estimator = "dob_function"
+    roles = ["motion", "force"]   # per coordinate (default: the machine's; all "motion")
     function_map = [[1, 1, 1], [1, -1, 0], [1, 0, -1]]   # the same as [function_map] matrix
 
     [scenario]
@@ -50,6 +51,15 @@ number of axes. Paths are relative to the study file.
     stiffness = 1e6            # N/m
     damping = 1e3              # N s/m
     mode = "exact"             # or "smooth" (with width, m)
+
+    [operator]                 # the operator's hand on the master (a bilateral pair; absent:
+    stiffness = 400.0          # the machine's): N/m, a spring-damper pulled along the hand path
+    damping = 8.0              # N s/m
+    axis = 0                   # the master
+
+    [scenario.hand]            # the hand path: kind push (depth, duration, t0), exploration
+    kind = "push"              # (amplitude, frequency) or file (path: a CSV with a hand_path
+    depth = 0.02               # column, optionally hand_velocity); the pair starts at its start
 
     [gains]                    # start gains: any fsmc.Gains field, or a file
     C = 30.0
@@ -96,15 +106,21 @@ DISTURBANCE_KINDS = {
 SPACES = ("legs", "axes", "function")
 CONTROLLER_KEYS = ("estimator", "reaching", "saturation", "ideal_sensor", "smoothing",
                    "function_map", "force_sensor", "contact_threshold", "dob_discretisation",
-                   "delay", "sensor_location")
+                   "delay", "sensor_location", "roles")
 SCENARIO_KEYS = ("dt", "horizon", "n_sub", "q0", "qd0", "force_reference", "reference",
-                 "disturbance")
+                 "disturbance", "hand")
+OPERATOR_KEYS = ("stiffness", "damping", "axis")
+HAND_KINDS = {  # kind -> its keys with defaults (fsmc.machines.bilateral's builders)
+    "push": dict(depth=0.02, duration=0.4, t0=0.05),
+    "exploration": dict(amplitude=0.01, frequency=2.0),
+    "file": dict(path=None),
+}
 ENVIRONMENT_KEYS = ("position", "stiffness", "damping", "mode", "width")
 MACHINE_KEYS = ("name", "axes", "coordinates", "axis_units", "coordinate_units")
 FUNCTION_MAP_KEYS = ("matrix",)
 SYSTEM_KEYS = {"machine": MACHINE_KEYS, "plant": None, "function_map": FUNCTION_MAP_KEYS,
                "controller": CONTROLLER_KEYS, "scenario": SCENARIO_KEYS,
-               "environment": ENVIRONMENT_KEYS, "gains": None}
+               "environment": ENVIRONMENT_KEYS, "operator": OPERATOR_KEYS, "gains": None}
 
 
 def _where(name: str, table: str, key: str) -> str:
@@ -256,11 +272,19 @@ def function_map_table(name: str, data: dict | None, n: int) -> FunctionMap | No
 # --- controller ----------------------------------------------------------------------------
 
 
-def controller_table(name: str, data: dict, function_map: FunctionMap, n: int) -> Controller:
+def controller_table(name: str, data: dict, function_map: FunctionMap, n: int,
+                     roles=None) -> Controller:
     """The controller of a [controller] table, on ``function_map`` unless the table gives its
-    own ``function_map`` matrix."""
+    own ``function_map`` matrix, with the machine's ``roles`` unless the table gives its own."""
     _unknown(name, "controller", data, CONTROLLER_KEYS)
     kw = dict(data)
+    if "roles" not in kw and roles is not None:
+        kw["roles"] = tuple(roles)
+    if "roles" in kw:
+        r = kw["roles"]
+        if not isinstance(r, (list, tuple)) or len(r) != n:
+            raise ValueError(f"{_where(name, 'controller', 'roles')} must be a list of {n} roles "
+                             f"('motion' or 'force'), one per coordinate, got {r!r}")
     if "function_map" in kw:
         kw["function_map"] = _matrix(_where(name, "controller", "function_map"),
                                      kw["function_map"], n)
@@ -387,15 +411,85 @@ def scenario_table(name: str, data: dict, plant: Plant, controller: Controller,
     if isinstance(n_sub, bool) or not isinstance(n_sub, int) or not 1 <= n_sub <= 1000:
         raise ValueError(f"{w('n_sub')} must be an integer in 1..1000, got {n_sub!r}")
     fm = controller.function_map
-    ref = _reference(name, data.get("reference", {}), horizon, dt, fm, base, plant.n)
+    # with a hand path the pair's references are zero (the slave follows the master, the
+    # force reference is zero) unless the table gives one
+    default_ref = {"kind": "sine", "amplitude": 0.0} if "hand" in data else {}
+    ref = _reference(name, data.get("reference", default_ref), horizon, dt, fm, base, plant.n)
     f_dis, (std, hold, mix) = _disturbances(name, data.get("disturbance", {}), n, dt, plant, fm, base)
     axes = plant.n
     f_ref = np.zeros((n, axes)) + per_axis(w("force_reference"), data.get("force_reference", 0.0),
                                            axes)
     q0 = per_axis(w("q0"), data["q0"], axes) if "q0" in data else None
     qd0 = per_axis(w("qd0"), data["qd0"], axes) if "qd0" in data else None
+    hand = None
+    if "hand" in data:
+        hand = _hand(name, data["hand"], horizon, dt, base)
+        if q0 is None:  # the pair starts where the hand does
+            q0 = np.full(axes, hand[0][0])
+        if qd0 is None:
+            qd0 = np.zeros(axes)
     sc = Scenario.from_reference(ref, dt, f_dis=f_dis, f_ref=f_ref, n_sub=n_sub, q0=q0, qd0=qd0)
+    if hand is not None:
+        sc = sc.with_hand(*hand)
     return sc.replace(dis_std=std, dis_mix=mix, dis_hold=hold)
+
+
+def _hand(name: str, data, horizon: float, dt: float, base: Path):
+    """[scenario.hand]: the operator's hand path and velocity ((N,) each): a push, a
+    sinusoidal exploration or a CSV file with a ``hand_path`` column (and optionally
+    ``hand_velocity``; else central differences)."""
+    where = f"{name}: scenario.hand"
+    if not isinstance(data, dict):
+        raise ValueError(f"{where} must be a table, got {data!r}")
+    data = dict(data)
+    kind = choice(f"{where}.kind", data.pop("kind", "push"), HAND_KINDS)
+    _unknown(name, "scenario.hand", data, tuple(HAND_KINDS[kind]))
+    from fsmc.machines import bilateral
+
+    if kind == "file":
+        path = _path(f"{where}.path", data.get("path"), base)
+        try:
+            table = np.genfromtxt(path, delimiter=",", names=True)
+        except (OSError, ValueError) as err:
+            raise ValueError(f"{where}.path: cannot read {path}: {err}") from None
+        names = table.dtype.names or ()
+        if "hand_path" not in names:
+            raise ValueError(f"{where}.path: {path} has no hand_path column (columns: "
+                             f"{', '.join(names)})")
+        x = np.atleast_1d(table["hand_path"]).astype(float)
+        if x.shape[0] != round(horizon / dt):
+            raise ValueError(f"{where}.path: {path} has {x.shape[0]} samples, the horizon "
+                             f"{horizon!r} s needs {round(horizon / dt)}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{where}.path: hand_path must be finite (sample "
+                             f"{int(np.argmin(np.isfinite(x)))})")
+        v = np.atleast_1d(table["hand_velocity"]).astype(float) if "hand_velocity" in names else None
+        return x, v
+    kw = {k: number(f"{where}.{k}", data.get(k, d)) for k, d in HAND_KINDS[kind].items()}
+    try:
+        sc = (bilateral.push(horizon, dt, **kw) if kind == "push"
+              else bilateral.exploration(horizon, dt, **kw))
+    except ValueError as err:
+        raise ValueError(f"{where} ({kind}): {err}") from None
+    return np.asarray(sc.hand_path), np.asarray(sc.hand_velocity)
+
+
+def operator_table(name: str, data, default) -> object:
+    """[operator]: the hand on the master (`fsmc.Operator`); absent: the machine's."""
+    if data is None:
+        return default
+    from fsmc.model.environment import Operator
+
+    _unknown(name, "operator", data, OPERATOR_KEYS)
+    w = lambda k: _where(name, "operator", k)
+    base = default if default is not None else Operator.create(0.0)
+    axis = data.get("axis", base.axis)
+    if isinstance(axis, bool) or not isinstance(axis, int) or axis < 0:
+        raise ValueError(f"{w('axis')} must be an axis index >= 0, got {axis!r}")
+    return Operator.create(
+        stiffness=number(w("stiffness"), data.get("stiffness", float(base.stiffness)), lo=0.0),
+        damping=number(w("damping"), data.get("damping", float(base.damping)), lo=0.0),
+        axis=axis)
 
 
 # --- environment and gains -----------------------------------------------------------------
@@ -454,13 +548,21 @@ def system(name: str, data: dict, base: Path):
             raise ValueError(f"{name}: a machine of its own with n = {n} axes needs a role map: "
                              f"[function_map] matrix = an {n}x{n} matrix")
         fm = machine.function_map if not own else catalogue.get("paper").function_map
-    controller = controller_table(name, data.get("controller", {}), fm, n)
+    controller = controller_table(name, data.get("controller", {}), fm, n,
+                                  None if own else machine.roles)
     if "scenario" in data or own or machine.name == "paper":
         # the paper's study scenario is the [scenario] table's defaults (1 s of eq. 26's sine)
         scenario = scenario_table(name, data.get("scenario", {}), plant, controller, base)
     else:
         scenario = machine.scenario
     environment = environment_table(name, data.get("environment"), n)
+    if environment is None and not own:
+        environment = machine.environment
+    operator = operator_table(name, data.get("operator"), None if own else machine.operator)
+    if operator is not None and not 0 <= operator.axis < n:
+        raise ValueError(f"{_where(name, 'operator', 'axis')} is {operator.axis} but the machine "
+                         f"has n = {n} axes")
+    environment = Environment.combine(environment, operator, n)
     gains = gains_table(name, data.get("gains", {}), base,
                         Gains.create(n) if own else machine.gains)
     if not controller.function_map.is_linear:

@@ -92,7 +92,8 @@ def _tune_schema():
 # table -> key -> (default, allowed python types, check or None)
 SCHEMA: dict[str, dict[str, tuple[Any, tuple, Any]]] = {"tune": _tune_schema()}
 
-SYSTEM_TABLES = ("machine", "plant", "function_map", "controller", "scenario", "environment", "gains")
+SYSTEM_TABLES = ("machine", "plant", "function_map", "controller", "scenario", "environment",
+                 "operator", "gains")
 # command-line overrides -> (table, key)
 OVERRIDES = {"steps": ("tune", "steps"), "horizon": ("scenario", "horizon"),
              "seed": ("tune", "seed"), "simulations": ("tune", "simulations"),
@@ -237,8 +238,11 @@ def from_dict(data: dict, name: str = "study", base: Path | None = None, **overr
     _check_size(name, values, _samples(name, tables.get("scenario", {})))
     built = system(name, tables, Path.cwd() if base is None else Path(base))
     g0 = built[5]
+    # log space: a per-coordinate gain needs every value > 0; a shared one scales its
+    # positive values by one factor (zeros stay zero) and needs one > 0
     zero = [p for p in t["params"] if p in g0.specs() and p != "alpha"
-            and float(getattr(g0, p).min()) <= 0]
+            and (float(getattr(g0, p).max()) <= 0 if p not in t["per_coordinate"]
+                 else float(getattr(g0, p).min()) <= 0)]
     if zero:
         where = ", ".join(f"gains.{p} = {getattr(g0, p).tolist()}" for p in zero)
         raise ValueError(f"{name}: tune.params: {zero} are 0 in the start gains ({where}) and "
@@ -370,12 +374,23 @@ def _check_size(name: str, values: dict, samples: float) -> None:
                              f"is {fmt(limit)}, fsmc.study.LIMITS); lower {key.split(' ')[0]}")
 
 
+def shipped(path: str | Path) -> Path:
+    """``path``, or the study of that name shipped in the package (``fsmc/studies/<name>.toml``,
+    e.g. ``"bilateral"``) when no such file exists and the name has no folder."""
+    p = Path(path)
+    if not p.exists() and p.parent == Path(".") and p.suffix in ("", ".toml"):
+        candidate = DEFAULT_STUDY.parent / f"{p.stem}.toml"
+        if candidate.is_file():
+            return candidate
+    return p
+
+
 def load(path: str | Path | None = None, **overrides) -> Study:
     """Read and validate a study TOML file (default: the paper study shipped in the package,
     ``fsmc/studies/paper.toml``)."""
     if path is None:
         path = DEFAULT_STUDY
-    path = Path(path)
+    path = shipped(path)
     try:
         st = path.stat()
     except FileNotFoundError:
