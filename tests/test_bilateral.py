@@ -295,3 +295,20 @@ def test_the_shipped_bilateral_study_describes_the_pair_at_its_wall(tmp_path):
                        if "scenario" in text else '[machine]\nname = "bilateral"\n' + text)
         with pytest.raises(ValueError, match=match):
             study.load(bad)
+
+
+def test_hybrid_matrix_refuses_what_it_cannot_read(machine, pair_models):
+    _, _, lin = pair_models[True]
+    with pytest.raises(ValueError, match=r"master=7"):
+        fsmc.analysis.hybrid_matrix(lin, [1.0], master=7)
+    with pytest.raises(ValueError, match=r"slave='wrist' is not an axis"):
+        fsmc.analysis.hybrid_matrix(lin, [1.0], slave="wrist")
+    with pytest.raises(ValueError, match=r"the same axis"):
+        fsmc.analysis.hybrid_matrix(lin, [1.0], master=1, slave=1)
+    with pytest.raises(ValueError, match=r"needs a model from fsmc.linearize"):
+        fsmc.analysis.hybrid_matrix(fsmc.analysis.LinearModel.from_matrices(
+            np.eye(2) * 0.5, np.ones((2, 1)), np.ones((1, 2)), np.zeros((1, 1)), DT), [1.0])
+    with pytest.raises(ValueError, match=r"ascending"):
+        fsmc.analysis.transparency(lin, [10.0, 1.0])
+    with pytest.raises(ValueError, match=r"tol must be a positive number"):
+        fsmc.analysis.transparency(lin, [1.0, 10.0], tol=0.0)

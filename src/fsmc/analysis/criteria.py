@@ -12,7 +12,9 @@ differentiable in the gains (and the plant), `jax.jit`-able with the controller 
 By default each reduces over the n function coordinates (n the plant's axes) to the worst
 one (largest Ms, smallest margins and bandwidth); ``per_coordinate=True`` returns the (n,)
 values. Where the worst coordinate is tied (equal gains in every coordinate) the gradient of
-the reduction is shared among the tied coordinates. Run them in float64. See `fsmc.analysis.frequency` for how
+the reduction is shared among the tied coordinates. ``environment``: an `fsmc.Environment`
+the loop is linearised with (a bilateral pair's operator holding its master). Run them in
+float64. See `fsmc.analysis.frequency` for how
 each quantity is defined and computed, and its accuracy.
 """
 
@@ -29,21 +31,23 @@ from fsmc.model.controller import Controller
 GAIN_MARGIN_KINDS = ("increase", "decrease", "nearest")
 
 
-def _report(plant, gains, controller, scenario, freqs):
-    model = linearize(plant, gains, controller, scenario)
+def _report(plant, gains, controller, scenario, freqs, environment=None):
+    model = linearize(plant, gains, controller, scenario, environment)
     # without freqs, the call of `loop_report(model)`: one compiled program for both
     return loop_report(model) if freqs is None else loop_report(model, freqs)
 
 
 def peak_sensitivity(plant, gains, controller: Controller = Controller(), scenario=None, *,
+                     environment=None,
                      per_coordinate: bool = False, freqs=None):
     """Peak input sensitivity ``Ms = max_f |S_c(f)|`` (ratio; 1/Ms is the smallest distance
     of the loop's Nyquist curve from -1): the largest over the coordinates, or (n,)."""
-    ms = _report(plant, gains, controller, scenario, freqs).ms
+    ms = _report(plant, gains, controller, scenario, freqs, environment).ms
     return ms if per_coordinate else jnp.max(ms)
 
 
 def gain_margin(plant, gains, controller: Controller = Controller(), scenario=None, *,
+                environment=None,
                 kind: str = "increase", per_coordinate: bool = False, freqs=None):
     """Gain margin [dB] of the coordinate loops: ``"increase"`` (default) the factor by which
     the loop gain can grow before instability (``inf`` if it can grow without bound),
@@ -53,7 +57,7 @@ def gain_margin(plant, gains, controller: Controller = Controller(), scenario=No
     smallest increase margin, the decrease margin nearest 0 dB)."""
     if kind not in GAIN_MARGIN_KINDS:
         raise ValueError(f"gain_margin kind must be one of {GAIN_MARGIN_KINDS}, got {kind!r}")
-    r = _report(plant, gains, controller, scenario, freqs)
+    r = _report(plant, gains, controller, scenario, freqs, environment)
     value = {"increase": r.gm_up_db, "decrease": r.gm_down_db, "nearest": r.gm_db}[kind]
     if per_coordinate:
         return value
@@ -65,57 +69,67 @@ def gain_margin(plant, gains, controller: Controller = Controller(), scenario=No
 
 
 def phase_margin(plant, gains, controller: Controller = Controller(), scenario=None, *,
+                 environment=None,
                  per_coordinate: bool = False, freqs=None):
     """Phase margin [deg] of the coordinate loops (the smallest over the coordinates)."""
-    pm = _report(plant, gains, controller, scenario, freqs).pm
+    pm = _report(plant, gains, controller, scenario, freqs, environment).pm
     return pm if per_coordinate else jnp.min(pm)
 
 
 def bandwidth(plant, gains, controller: Controller = Controller(), scenario=None, *,
+              environment=None,
               per_coordinate: bool = False, freqs=None):
     """Closed-loop bandwidth [Hz]: the first frequency at which ``|S_c|`` rises through
     -3 dB (the smallest over the coordinates)."""
-    bw = _report(plant, gains, controller, scenario, freqs).bandwidth
+    bw = _report(plant, gains, controller, scenario, freqs, environment).bandwidth
     return bw if per_coordinate else jnp.min(bw)
 
 
 def max_pole_real(plant, gains, controller: Controller = Controller(), scenario=None, *,
+                  environment=None,
                   temperature: float = 0.0):
     """The largest real part [1/s] of the closed loop's continuous-equivalent poles,
     ``log(max |z|) / dt`` (negative: stable; pure delays at z = 0 do not count).
     ``temperature`` [1/s] > 0: a smooth upper bound within ``temperature * log(s)`` (s states),
     differentiable also where the dominant pole is repeated (equal gains in every
     coordinate make each pole n-fold)."""
-    return spectral_abscissa(linearize(plant, gains, controller, scenario), temperature)
+    return spectral_abscissa(linearize(plant, gains, controller, scenario, environment),
+                             temperature)
 
 
 def disk_margin(plant, gains, controller: Controller = Controller(), scenario=None, *,
+                environment=None,
                 multiloop: bool = True, skew: float = 0.0, freqs=None):
     """The disk margin at the plant input (`fsmc.analysis.robustness`): multiloop (every
     input channel perturbed at once; default) or the smallest loop-at-a-time margin
     (``multiloop=False``). 0 for an unstable loop. Differentiable in the gains (the mu bound's
     D-scaling iterations are differentiated through)."""
-    dm = robustness.disk_margins(linearize(plant, gains, controller, scenario), skew=skew,
-                                 freqs=freqs, multiloop=multiloop)
+    dm = robustness.disk_margins(linearize(plant, gains, controller, scenario, environment),
+                                 skew=skew, freqs=freqs, multiloop=multiloop)
     return dm.multiloop if multiloop else jnp.min(dm.loop_at_a_time)
 
 
 def loop_disk_margin(plant, gains, controller: Controller = Controller(), scenario=None, *,
+                     environment=None,
                      skew: float = 0.0, freqs=None):
     """The smallest loop-at-a-time disk margin at the plant input (cheaper than the
     multiloop `disk_margin`, and larger or equal)."""
     return disk_margin(plant, gains, controller, scenario, multiloop=False, skew=skew,
-                       freqs=freqs)
+                       freqs=freqs, environment=environment)
 
 
 def delay_margin_samples(plant, gains, controller: Controller = Controller(), scenario=None, *,
+                         environment=None,
                          freqs=None):
     """The delay margin at the plant input in samples (extra delay, every channel, that puts
     a closed-loop pole on the unit circle; 0 for an unstable loop)."""
-    return robustness.delay_margin(linearize(plant, gains, controller, scenario), freqs).samples
+    model = linearize(plant, gains, controller, scenario, environment)
+    return robustness.delay_margin(model, freqs).samples
 
 
 def delay_margin(plant, gains, controller: Controller = Controller(), scenario=None, *,
+                 environment=None,
                  freqs=None):
     """The delay margin at the plant input [s]."""
-    return robustness.delay_margin(linearize(plant, gains, controller, scenario), freqs).seconds
+    model = linearize(plant, gains, controller, scenario, environment)
+    return robustness.delay_margin(model, freqs).seconds

@@ -3,7 +3,8 @@
 ``constraints={"peak_sensitivity": 2.0, "phase_margin": 45.0}`` bounds criteria of
 `fsmc.analysis.criteria`, computed on the linearised loop of the nominal plant with the
 run's controller (its sensor model included: with the quantised sensor, the velocity filter
-``g_v`` is part of the loop) and the scenario's sample time:
+``g_v`` is part of the loop) and the scenario's sample time (and, for a bilateral pair, the
+operator's hand on its master: `loop_environment`):
 
     peak_sensitivity <= limit     gain_margin >= limit [dB]     phase_margin >= limit [deg]
     bandwidth >= limit [Hz]       max_pole_real <= limit [1/s] (negative: a decay rate)
@@ -78,28 +79,49 @@ def corner_plants(plant, spread: float) -> list:
                       for c in (1.0 - spread, 1.0 + spread)]
 
 
-def values(plant, gains, controller, scenario, constraints, spread: float = 0.0) -> dict:
+def loop_environment(environment):
+    """The environment the constraints' loop is linearised with: the operator's hand alone
+    (free of any surface) when the run has one, so that a bilateral pair's common mode is held
+    as in use; else none (the free loop)."""
+    if environment is None or getattr(environment, "operator", None) is None:
+        return None
+    from fsmc.model.environment import Environment
+
+    n = int(jnp.shape(environment.stiffness)[-1]) if jnp.ndim(environment.stiffness) else None
+    if n is None:
+        raise ValueError("constraints with an operator need an environment of (n,) arrays")
+    return Environment.free(n).with_operator(environment.operator)
+
+
+def values(plant, gains, controller, scenario, constraints, spread: float = 0.0,
+           environment=None) -> dict:
     """Each constrained criterion of ``gains`` (jit/vmap-able); a ``_worst`` criterion is the
-    worst over `corner_plants`."""
+    worst over `corner_plants`. ``environment``: the run's (`loop_environment` picks what the
+    loop is linearised with)."""
+    env = loop_environment(environment)
     from fsmc.analysis import criteria
 
     out = {}
     for name, _ in constraints:
         if name.endswith(WORST):
             base = name[:-len(WORST)]
-            each = jnp.stack([getattr(criteria, base)(p, gains, controller, scenario)
+            each = jnp.stack([getattr(criteria, base)(p, gains, controller, scenario,
+                                                      environment=env)
                               for p in corner_plants(plant, spread)])
             out[name] = jnp.max(each) if KINDS[name] == "max" else jnp.min(each)
         else:
-            out[name] = getattr(criteria, name)(plant, gains, controller, scenario)
+            out[name] = getattr(criteria, name)(plant, gains, controller, scenario,
+                                                environment=env)
     return out
 
 
-def penalty(plant, gains, controller, scenario, constraints, spread: float = 0.0):
+def penalty(plant, gains, controller, scenario, constraints, spread: float = 0.0,
+            environment=None):
     """The penalty (module docstring) of ``gains``: 0 inside every bound."""
     total = 0.0
     for name, limit in constraints:
-        v = values(plant, gains, controller, scenario, ((name, limit),), spread)[name]
+        v = values(plant, gains, controller, scenario, ((name, limit),), spread,
+                   environment)[name]
         if KINDS[name] == "max":
             excess = (v - limit) / abs(limit)
         else:

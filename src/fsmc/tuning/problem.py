@@ -347,7 +347,7 @@ def _build(kind, params, controller, objective, risk, spread, constraints=()):
         def pen(u, dyn):
             plant, g0, sc, env = dyn
             return cons.penalty(plant, space_of(g0).gains(u, g0), controller, sc, constraints,
-                                spread)
+                                spread, env)
 
         if kind == "penalty":
             return jax.jit(jax.vmap(pen, in_axes=(0, None)))
@@ -357,7 +357,7 @@ def _build(kind, params, controller, objective, risk, spread, constraints=()):
         def crit(u, dyn):
             plant, g0, sc, env = dyn
             return cons.values(plant, space_of(g0).gains(u, g0), controller, sc, constraints,
-                               spread)
+                               spread, env)
 
         return jax.jit(jax.vmap(crit, in_axes=(0, None)))
     raise ValueError(kind)
