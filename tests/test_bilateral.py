@@ -299,7 +299,7 @@ def test_the_shipped_bilateral_study_describes_the_pair_at_its_wall(tmp_path):
 
 def test_hybrid_matrix_refuses_what_it_cannot_read(machine, pair_models):
     _, _, lin = pair_models[True]
-    with pytest.raises(ValueError, match=r"master=7"):
+    with pytest.raises(ValueError, match=r"master must be an axis index in \[0, 1\].*got 7"):
         fsmc.analysis.hybrid_matrix(lin, [1.0], master=7)
     with pytest.raises(ValueError, match=r"slave='wrist' is not an axis"):
         fsmc.analysis.hybrid_matrix(lin, [1.0], slave="wrist")
