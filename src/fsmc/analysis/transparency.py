@@ -135,13 +135,26 @@ def pair_metrics(traj, *, master: int = 0, slave: int = 1, contact_force: float 
             "diverged": bool(traj.diverged)}
 
 
-def virtual_mass(traj, *, master: int = 0, start: int = 0) -> tuple[float, float]:
-    """The mass [kg] and damping [N s/m] the operator feels in free motion, fitted by least
-    squares to ``F_h = m a + b v`` over samples ``start..`` of a run (the master's velocity
-    ``v`` and its central-difference acceleration ``a``; ``F_h = -f_env[master]``)."""
+def virtual_mass(traj, *, master: int = 0, start: int = 0,
+                 frequency: float | None = None) -> tuple[float, float]:
+    """The mass [kg] and damping [N s/m] the operator feels in free motion, from samples
+    ``start..`` of a run (``F_h = -f_env[master]``, the master's true velocity ``v``).
+
+    With ``frequency`` [Hz] (that of a sinusoidal exploration): from the impedance
+    ``Z = F_h / v`` at that frequency, the phasors fitted by least squares, ``m = Im Z / w``,
+    ``b = Re Z`` (robust to the chattering of a quantised sensor). Without: a least-squares fit
+    of ``F_h = m a + b v`` in the time domain (``a`` the central difference of ``v``)."""
     t = np.asarray(traj.t)
     v = np.asarray(traj.qd)[:, master]
     F_h = -np.asarray(traj.f_env)[:, master]
+    if frequency is not None:
+        w = 2 * np.pi * float(frequency)
+        tt = t[start:]
+        X = np.stack([np.ones_like(tt), np.cos(w * tt), np.sin(w * tt)], 1)
+        cv = np.linalg.lstsq(X, v[start:], rcond=None)[0]
+        cf = np.linalg.lstsq(X, F_h[start:], rcond=None)[0]
+        Z = complex(cf[1], -cf[2]) / complex(cv[1], -cv[2])
+        return float(Z.imag / w), float(Z.real)
     dt = float(t[1] - t[0])
     a = np.gradient(v, dt)
     X = np.stack([a, v], 1)[start + 1:-1]

@@ -128,9 +128,15 @@ def _run_tune(args) -> int:
     except ValueError as err:  # fsmc._files.OutputError included (a full disk, a link, ...)
         args.parser.error(str(err))
     h = r["holdout"]
+    sims = lambda m: f" ({r['simulations'][m]} simulations)" if m in r["simulations"] else ""
+    label = lambda m: "start" if m == "paper" else m  # the start gains are stored as "paper"
     print("held-out RMS error: " + ", ".join(
-        f"{m} {v['rms_error']:.3e} m" + (f" ({r['simulations'][m]} simulations)" if m in r["simulations"] else "")
-        for m, v in h.items()))
+        f"{label(m)} {v['rms_error']:.3e} m" + sims(m) for m, v in h.items()))
+    objective = st.values["tune"]["objective"]
+    if objective != "rms_error":  # the study's own objective too (a force error, a weighted sum)
+        print("held-out objective (" + (objective if isinstance(objective, str) else
+                                        "+".join(objective)) + "): " + ", ".join(
+            f"{label(m)} {v['objective']:.4g}" for m, v in h.items()))
     print(f"wrote {len(r['files'])} files to {out}")
     return 0
 

@@ -58,7 +58,7 @@ class Operator(Record):
 
     def force(self, x_h, v_h, q, qd):
         """The hand's force on its axis in the contact force's sign [N]."""
-        return -(self.stiffness * (x_h - q) + self.damping * (v_h - qd))
+        return hand_force(self.stiffness, self.damping, x_h, v_h, q, qd)
 
 
 def hand_force(stiffness, damping, x_h, v_h, q, qd):
