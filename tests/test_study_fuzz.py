@@ -72,6 +72,8 @@ PLAUSIBLE = {
     "pos_noise": [0.0, 1e-9], "smoothing": [1e-8, 1e-6], "contact_threshold": [0.0, 0.05, 2.0],
     "force_sensor": ["ideal", "observer"], "dob_discretisation": ["sampled", "exact"],
     "delay": [0, 1, 3, 64, 65, -1, 1.5], "sensor_location": ["motor", "load", "shaft"],
+    "roles": [["motion", "motion", "motion"], ["motion", "motion", "force"], ["force"],
+              ["motion", "speed", "force"], "motion"],
     "function_map": [[[1, 1, 1], [1, -1, 0], [1, 0, -1]], [[1, 1, 1], [1, 1, 1], [0, 0, 1]]],
     "position": [0.0, 1e-6], "stiffness": [0.0, 1e6], "damping": [0.0, 1e3],
     "mode": ["exact", "smooth"], "width": [1e-9, 1e-8],

@@ -565,6 +565,12 @@ def system(name: str, data: dict, base: Path):
     environment = Environment.combine(environment, operator, n)
     gains = gains_table(name, data.get("gains", {}), base,
                         Gains.create(n) if own else machine.gains)
+    from fsmc.rollout.validate import check_roles
+
+    try:  # a force role needs a force loop in the start gains
+        check_roles(controller, gains, n)
+    except ValueError as err:
+        raise ValueError(f"{_where(name, 'controller', 'roles')}: {err}") from None
     if not controller.function_map.is_linear:
         controller.function_map.check_rank_at(scenario.q0)
     axes = _names(name, mt, "axes", n, None if own else machine.axes)
