@@ -8,7 +8,9 @@ section 6, and the role map's coordinates have roles: a ``"motion"`` coordinate 
 eq. 3 (with eq. 13's terms, gated by contact), a ``"force"`` coordinate on
 ``sigma = Q (phid - phid_ref) - theta + Gamma f_phi`` with no position term (C absent from
 eq. 6 too) and ``theta_k = theta_(k-1) + dt K_f (f_ref - f_phi)`` at every sample;
-``f_phi = J f_meas`` with an ideal force sensor (the hand's and the wall's forces). Python
+``f_phi = J f_meas`` with an ideal force sensor (the hand's and the wall's forces) or the
+reaction-force observer of section 6 (the DOB's estimate less the known loads, friction at
+the measured velocity, passed through the DOB's own filter). Python
 loops over time and axes, float64, matrix-vector products written out; it shares nothing with
 fsmc but the public constructors and `fsmc.simulate` (to compare).
 
@@ -82,7 +84,7 @@ def rk4(par, case, i, q, qd, force, x_h, v_h, dt, n_sub):
 
 
 def reference_loop(par, gains, J, roles, case, x_h, v_h, *, estimator, ideal_sensor,
-                   n_sub=1, contact_threshold=0.05):
+                   n_sub=1, contact_threshold=0.05, force_sensor="ideal"):
     N, n = len(x_h), J.shape[0]
     dt = DT
     J_inv = np.linalg.inv(J)
@@ -91,7 +93,7 @@ def reference_loop(par, gains, J, roles, case, x_h, v_h, *, estimator, ideal_sen
     force_role = np.array([r == "force" for r in roles])
     C_eff = np.where(force_role, 0.0, C)  # a force coordinate has no position term
     mn, limit, quantum = par["mass_nominal"], par["force_limit"], par["quantum"]
-    out = {f: np.zeros((N, n)) for f in FIELDS + ("theta",)}
+    out = {f: np.zeros((N, n)) for f in FIELDS + ("theta", "f_meas")}
     q = np.full(n, x_h[0])
     qd = np.zeros(n)
     q_meas = q.copy() if ideal_sensor else np.array([quantise(v, quantum) for v in q])
@@ -106,8 +108,18 @@ def reference_loop(par, gains, J, roles, case, x_h, v_h, *, estimator, ideal_sen
     else:
         z = np.zeros(n)
     force_prev, sigma_prev, theta = np.zeros(n), None, np.zeros(n)
+    z_load = np.zeros(n)  # the reaction-force observer's filtered model of the known loads
     for k in range(N):
-        f_meas = np.array([external_force(case, i, q[i], qd[i], x_h[k], v_h[k]) for i in range(n)])
+        f_true = np.array([external_force(case, i, q[i], qd[i], x_h[k], v_h[k]) for i in range(n)])
+        if force_sensor == "observer":
+            # section 6's reaction-force observer: the DOB's estimate less the modelled loads
+            # (friction at the measured velocity) passed through the DOB's own filter
+            if estimator == "dob_robot":
+                f_meas = (z - L * mn * qd_meas) - z_load
+            else:
+                f_meas = mn * matvec(J_inv, (z - L * matvec(J, qd_meas)) - z_load)
+        else:
+            f_meas = f_true
         in_contact = sum(f_meas) > contact_threshold
         f_phi_all = matvec(J, f_meas)
         for c in range(n):
@@ -138,12 +150,18 @@ def reference_loop(par, gains, J, roles, case, x_h, v_h, *, estimator, ideal_sen
             u = phidd_des
         cmd = mn * matvec(J_inv, u)
         force = np.array([limit[i] * math.tanh(cmd[i] / limit[i]) for i in range(n)])
+        if force_sensor == "observer":
+            load = np.array([par["viscous"][i] * qd_meas[i]
+                             + par["coulomb"][i] * math.tanh(qd_meas[i] / par["v_s"])
+                             for i in range(n)])
+            own = load if estimator == "dob_robot" else matvec(J, load / mn)
+            z_load = a * z_load + (1.0 - a) * own
         if estimator == "dob_function":
             z = a * z + (1.0 - a) * (matvec(J, force / mn) + L * phid)
         elif estimator == "dob_robot":
             z = a * z + (1.0 - a) * (force + L * mn * qd_meas)
         row = dict(q=q, qd=qd, q_meas=q_meas, qd_meas=qd_meas, force=force, sigma=sigma,
-                   d_hat=d_hat_axes, f_env=f_meas, theta=theta)
+                   d_hat=d_hat_axes, f_env=f_true, theta=theta, f_meas=f_meas)
         for f, v in row.items():
             out[f][k] = v
         nxt = [rk4(par, case, i, q[i], qd[i], force[i], x_h[k], v_h[k], dt, n_sub)
@@ -192,6 +210,12 @@ CASES = {
     "stiff-wall-none-ideal-nsub2": dict(
         J=BILATERAL, hand="push", walls={1: (2e-3, 5e4, 5.0)}, estimator="none", ideal=True,
         n_sub=2, tol=1e-6),
+    "free-exploration-observer-dob_function-filtered": dict(
+        J=BILATERAL, hand="sine", walls={}, estimator="dob_function", ideal=False, quantum=0.0,
+        force_sensor="observer", tol=1e-10),
+    "soft-wall-observer-dob_robot-quantised": dict(
+        J=BILATERAL, hand="push", walls={1: (2e-3, 2e3, 5.0)}, estimator="dob_robot",
+        ideal=False, force_sensor="observer", tol=1e-6),
     "multilateral-two-walls-dob_function": dict(
         J=MULTILATERAL, hand="push", walls={1: (2e-3, 2e3, 5.0), 2: (2.05e-3, 2e3, 5.0)},
         estimator="dob_function", ideal=False, tol=1e-6),
@@ -218,7 +242,8 @@ def run_fsmc(case, n, par, roles, gains, x_h, v_h):
                                                      "force_limit", "v_s", "quantum")})
     g = fsmc.Gains.create(n, **gains)
     ctrl = fsmc.Controller(estimator=case["estimator"], ideal_sensor=case["ideal"],
-                           function_map=fsmc.FunctionMap.linear(case["J"]), roles=roles)
+                           function_map=fsmc.FunctionMap.linear(case["J"]), roles=roles,
+                           force_sensor=case.get("force_sensor", "ideal"))
     z = np.zeros((len(x_h), n))
     sc = fsmc.Scenario.from_arrays(DT, z, z, z, z, n_sub=case.get("n_sub", 1),
                                    q0=np.full(n, x_h[0]), qd0=0.0, hand_path=x_h,
@@ -241,7 +266,8 @@ def test_simulate_matches_numpy_reference(name):
     x_h, v_h = hand_signal(case["hand"], N_SAMPLES)
     ref = reference_loop(par, gains, np.asarray(case["J"], float), roles, case, x_h, v_h,
                          estimator=case["estimator"], ideal_sensor=case["ideal"],
-                         n_sub=case.get("n_sub", 1))
+                         n_sub=case.get("n_sub", 1),
+                         force_sensor=case.get("force_sensor", "ideal"))
     traj = run_fsmc(case, n, par, roles, gains, x_h, v_h)
     assert not bool(traj.diverged)
     for field in FIELDS:
@@ -255,3 +281,7 @@ def test_simulate_matches_numpy_reference(name):
         assert ref["f_env"][:, i].max() > 0.2, f"{name}: axis {i} never presses its wall"
     assert np.abs(ref["theta"][:, -1]).max() > 0.0  # the force coordinate's loop runs
     assert np.abs(ref["q"][:, 0]).max() > 1e-3  # the master moves by millimetres
+    if case.get("force_sensor") == "observer":  # an estimate (the nominal masses differ
+        # from the true ones here), not the true force: the observer's path is the one run
+        err = np.abs(ref["f_meas"] - ref["f_env"]).max() / np.abs(ref["f_env"]).max()
+        assert err > 1e-4, err
