@@ -28,24 +28,11 @@ import numpy as np
 import pytest
 
 import fsmc
+from test_reference_n_axes import matvec, quantise  # the n-axis reference's plain helpers
 
 DT = 1e-4
 N_SAMPLES = 1500
 FIELDS = ("q", "qd", "q_meas", "qd_meas", "force", "sigma", "d_hat", "f_env")
-
-
-def matvec(a, v):
-    out = np.zeros(a.shape[0])
-    for i in range(a.shape[0]):
-        s = 0.0
-        for j in range(a.shape[1]):
-            s += a[i, j] * v[j]
-        out[i] = s
-    return out
-
-
-def quantise(x, quantum):
-    return x if quantum == 0.0 else quantum * np.round(x / quantum)
 
 
 def external_force(case, i, q, qd, x_h, v_h):
