@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fsmc.analysis._compile import COMPILER_OPTIONS
 from fsmc.model.controller import Controller
 from fsmc.model.environment import Environment
 from fsmc.model.plant import Plant
@@ -349,15 +350,18 @@ def _build(kind, params, controller, objective, risk, spread, constraints=()):
             return cons.penalty(plant, space_of(g0).gains(u, g0), controller, sc, constraints,
                                 spread, env)
 
+        # analysis programs: many small linear-algebra ops, compiled without XLA's backend
+        # optimisations (`fsmc.analysis._compile`)
         if kind == "penalty":
-            return jax.jit(jax.vmap(pen, in_axes=(0, None)))
+            return jax.jit(jax.vmap(pen, in_axes=(0, None)), compiler_options=COMPILER_OPTIONS)
         if kind == "penalty_grad":
-            return jax.jit(jax.vmap(jax.value_and_grad(pen), in_axes=(0, None)))
+            return jax.jit(jax.vmap(jax.value_and_grad(pen), in_axes=(0, None)),
+                           compiler_options=COMPILER_OPTIONS)
 
         def crit(u, dyn):
             plant, g0, sc, env = dyn
             return cons.values(plant, space_of(g0).gains(u, g0), controller, sc, constraints,
                                spread, env)
 
-        return jax.jit(jax.vmap(crit, in_axes=(0, None)))
+        return jax.jit(jax.vmap(crit, in_axes=(0, None)), compiler_options=COMPILER_OPTIONS)
     raise ValueError(kind)
