@@ -1,6 +1,8 @@
 """Strict numerics for the whole suite: float64 and no implicit rank promotion."""
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
@@ -12,14 +14,32 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # 0 of 11 with NPROC=1 (README "Known issues"). The suite already runs one process per core.
 os.environ.setdefault("NPROC", "1")
 
-# Not XLA's backend optimisation level 0, though it compiles about 40 % faster
-# (tests/test_one_loop.py: 251 s -> 155 s): it changes results at about 1e-9 relative (FMA
-# contraction), and the shipped record, generated at the default level, then differs from a
-# fresh one by 1.3e-9 (tests/test_own_machine.py, rtol 1e-9). The suite runs what users run.
+# XLA's backend optimisation level 1 instead of the default 2: it compiles about 30 % faster
+# (three estimators' sweeps, simulations and gradients of the paper loop: 13.9 s -> 9.9 s)
+# and gave bit-identical results on those programs, quantised sensor included, so the suite
+# still checks the numbers users get. Not level 0: it compiles about 40 % faster but changes
+# results at about 1e-9 relative (no FMA contraction), and the shipped record, generated at
+# the default level, then differs from a fresh one by 1.3e-9 (tests/test_own_machine.py).
+# Subprocesses inherit the flag; a test that sets XLA_FLAGS for its own processes drops it.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"),
+                                                     "--xla_backend_optimization_level=1"]))
 
-# No persistent compilation cache: with jaxlib 0.10.2 its executable (de)serialisation crashed
-# xdist workers (segmentation faults in executable.serialize() and in reading an entry) in
-# three full runs; every process compiles for itself.
+# One persistent compilation cache for every process of a run (the xdist workers, notebook
+# kernels, CLI and README subprocesses inherit the variables), in a fresh folder that the
+# controlling process removes at the end: a program compiled once is read back elsewhere
+# (1362 of 3280 compilations in a full run) instead of compiled again. A cached executable is
+# the one compiled (the results are the same). Earlier, with XLA's default intra-op pool of
+# two threads, serialising an executable crashed a worker in three full runs; with one thread
+# (NPROC=1 above) none crashed in the three full runs that shared a cache this way.
+if "FSMC_SUITE_JAX_CACHE" not in os.environ:
+    os.environ["FSMC_SUITE_JAX_CACHE"] = tempfile.mkdtemp(prefix="fsmc-suite-jax-cache-")
+    _OWN_CACHE = True
+else:
+    _OWN_CACHE = False
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["FSMC_SUITE_JAX_CACHE"])
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 import jax  # noqa: E402
 
@@ -43,3 +63,9 @@ def _release_compiled_programs():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+def pytest_unconfigure(config):
+    """The process that made the run's compilation cache removes it (not an xdist worker)."""
+    if _OWN_CACHE and not hasattr(config, "workerinput"):
+        shutil.rmtree(os.environ["FSMC_SUITE_JAX_CACHE"], ignore_errors=True)
