@@ -107,8 +107,8 @@ class Problem:
     Every forward evaluation is one leg-first rollout of a batch of rows, each a gain point
     and a member key (its disturbance key and plant draw): B gain sets against E members
     are B x E rows, M gain sets paired with M members (the zeroth-order directions) M rows,
-    the held-out report B x H rows with every metric; all through one compiled program per
-    padded row count (`ROW_BUCKET`). The pathwise gradient is a separate program, compiled
+    the held-out report B x H rows with every metric; all through one compiled program, in
+    chunks of `ROW_BUCKET` rows. The pathwise gradient is a separate program, compiled
     when the gradient stage first runs."""
 
     def __init__(self, plant: Plant, space: Space, scenario: Scenario, controller: Controller,
@@ -161,9 +161,10 @@ class Problem:
     # ------------------------------------------------------------ rows
     # Every forward evaluation (training matrix, paired directions, selection, held-out
     # report) is a batch of independent rows: a gain point, a disturbance key and a plant.
-    # The rows are padded to a power of two of at least ROW_BUCKET, so that one (rarely two)
-    # compiled programs serve a whole run whatever its population, ensemble stage and
-    # held-out size (each compile costs seconds).
+    # The rows go through in chunks of ROW_BUCKET (the last padded), so that one compiled
+    # program serves a whole run whatever its population, ensemble stage and held-out size
+    # (each compile costs seconds; padding to powers of two compiled a second size, 512, for
+    # the default study's held-out report: 3.2 s).
     def _rows(self, U, keys, with_metrics, plant=None, cols=None):
         """The forward program over rows (U (M, d), member keys ``keys[cols]`` (M,)): the
         objective values (M, ...) and, ``with_metrics``, the metrics (M,) each. Each row's key
@@ -173,11 +174,14 @@ class Problem:
         data = np.asarray(jax.random.key_data(keys))
         data = data if cols is None else data[cols]
         M = len(U)
-        size = max(ROW_BUCKET, 1 << max(M - 1, 0).bit_length())
+        size = ROW_BUCKET * max(1, -(-M // ROW_BUCKET))
         take = np.minimum(np.arange(size), M - 1)  # pad by repeating the last row
         metrics = with_metrics or self.objective.from_metrics is not None
-        value, out = self._shared("rows_metrics" if metrics else "rows")(U[take], data[take], plant)
-        return np.asarray(value)[:M], {k: np.asarray(v)[:M] for k, v in out.items()}
+        fn = self._shared("rows_metrics" if metrics else "rows")
+        parts = [fn(U[t], data[t], plant) for t in np.split(take, size // ROW_BUCKET)]
+        value = np.concatenate([np.asarray(v) for v, _ in parts])[:M]
+        out = {k: np.concatenate([np.asarray(o[k]) for _, o in parts])[:M] for k in parts[0][1]}
+        return value, out
 
     def objective_matrix(self, U, keys) -> np.ndarray:
         """(B, E, ...) objective of each row of U under each member of keys; not counted."""
@@ -288,7 +292,7 @@ class Problem:
 
 _JITTED: dict = {}
 ANALYSIS_CHUNK = 8
-ROW_BUCKET = 128  # the smallest padded batch of forward rows (about the cost of 32 on a CPU)
+ROW_BUCKET = 128  # the forward rows' one compiled batch (about the cost of 32 on a CPU)
 
 
 def _loss_weights_fn(risk):
