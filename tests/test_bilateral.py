@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -171,6 +172,48 @@ def test_against_a_wall_the_forces_meet(machine, k_e):
             assert abs(nearest - p) < abs(p) * abs(p) / fast, (scale, nearest, p)
 
 
+def test_a_step_in_stiffness_within_a_run(machine):
+    """A wall that turns 25 times stiffer while the slave presses it: the wall's force jumps
+    by the factor at the step, the pair is pushed back, and the forces meet again (action and
+    reaction) at the equilibrium of a wall that was stiff from the start."""
+    env = bilateral.wall(bilateral.SOFT_WALL)
+    ctrl = machine.controller(ideal_sensor=True)
+    run = lambda sc, e: fsmc.simulate(machine.plant, machine.gains, sc, operator=machine.operator,
+                                      environment=e, controller=ctrl)
+    k0 = 5000  # sample of the step, 0.5 s: the hand has finished its push at 0.45 s
+    stepped = run(bilateral.push(horizon=1.5).with_stiffness_step(k0 * DT, 25.0), env)
+    stiff = run(bilateral.push(horizon=1.5),
+                bilateral.wall(bilateral.SOFT_WALL * 25.0))
+    f = np.asarray(stepped.f_env)
+    F_h, F_e = -f[:, 0], f[:, 1]
+    assert F_e[k0 - 1] > 1.0 and abs(F_h[k0 - 1] - F_e[k0 - 1]) < 1e-2 * F_e[k0 - 1]
+    # at the step the slave has not moved yet: its wall's spring force is 25 times larger
+    # (the damping part is unchanged, the slave at rest)
+    x_s, v_s = np.asarray(stepped.q)[k0, 1], np.asarray(stepped.qd)[k0, 1]
+    spring = bilateral.SOFT_WALL * (x_s - bilateral.WALL_POSITION)
+    assert F_e[k0] == pytest.approx(25.0 * spring + bilateral.WALL_DAMPING * v_s, rel=1e-12)
+    assert F_e[k0] > 20.0 * F_e[k0 - 1]
+    assert np.asarray(stepped.q)[-1, 1] < x_s  # pushed back out of the stiffer wall
+    assert abs(F_h[-1] - F_e[-1]) < 1e-3 * F_e[-1]
+    np.testing.assert_allclose(np.asarray(stepped.q)[-1], np.asarray(stiff.q)[-1], rtol=1e-6)
+    np.testing.assert_allclose(F_e[-1], np.asarray(stiff.f_env)[-1, 1], rtol=1e-5)
+    # refused by name; under jit a negative factor flags the run
+    with pytest.raises(ValueError, match=r"stiffness_scale must be finite and >= 0; sample 3 "
+                                         r"of axis 1"):
+        z = np.ones((10, 2))
+        z[3, 1] = -1.0
+        bilateral.push(horizon=10 * DT).with_stiffness_scale(z)
+    with pytest.raises(ValueError, match=r"stiffness_scale must have shape \(10, 2\)"):
+        bilateral.push(horizon=10 * DT).with_stiffness_scale(np.ones((9, 2)))
+    with pytest.raises(ValueError, match=r"with_stiffness_step factor"):
+        bilateral.push(horizon=10 * DT).with_stiffness_step(0.0, -2.0)
+    sc = bilateral.push(horizon=20 * DT)
+    flagged = jax.jit(lambda k: fsmc.simulate(
+        machine.plant, machine.gains, sc.replace(stiffness_scale=jnp.ones((20, 2)) * k),
+        operator=machine.operator, environment=env, controller=ctrl))(-1.0)
+    assert bool(flagged.invalid) and bool(flagged.diverged)
+
+
 def test_a_force_role_without_a_force_loop_is_refused(machine):
     gains = machine.gains.replace(Gamma=[0.0, 0.0], K_f=[0.0, 0.0])
     with pytest.raises(ValueError, match=r"roles\[1\].*coordinate 2.*Gamma\[1\]"):
@@ -276,8 +319,12 @@ def test_the_shipped_bilateral_study_describes_the_pair_at_its_wall(tmp_path):
     src = tmp_path / "s.toml"
     src.write_text('[machine]\nname = "bilateral"\n[controller]\nroles = ["motion", "force"]\n'
                    '[operator]\nstiffness = 250.0\n[scenario]\nhorizon = 0.3\n'
-                   '[scenario.hand]\nkind = "file"\npath = "hand.csv"\n')
+                   '[scenario.hand]\nkind = "file"\npath = "hand.csv"\n'
+                   '[scenario.stiffness_step]\ntime = 0.1\nfactor = 3.0\naxes = [1]\n')
     st2 = study.load(src)
+    scale = np.asarray(st2.scenario().stiffness_scale)
+    np.testing.assert_array_equal(scale[:1000], 1.0)
+    np.testing.assert_array_equal(scale[1000:], [[1.0, 3.0]] * 2000)
     assert float(st2.environment().operator.stiffness) == 250.0
     assert float(st2.environment().operator.damping) == 8.0  # the machine's, kept
     np.testing.assert_allclose(np.asarray(st2.scenario().hand_path), 5e-3 * np.sin(4 * np.pi * t))
@@ -288,13 +335,51 @@ def test_the_shipped_bilateral_study_describes_the_pair_at_its_wall(tmp_path):
             ('[operator]\nstiff = 1.0\n', r"unknown key operator.stiff"),
             ('[controller]\nroles = ["motion"]\n', r"controller.roles must be a list of 2"),
             ('[scenario.hand]\nkind = "file"\npath = "t.csv"\n', r"no hand_path column"),
-            ('[scenario.hand]\nkind = "wave"\n', r"scenario.hand.kind must be one of")):
+            ('[scenario.hand]\nkind = "wave"\n', r"scenario.hand.kind must be one of"),
+            ('[scenario.stiffness_step]\ntime = 0.1\n', r"stiffness_step.factor is required"),
+            ('[scenario.stiffness_step]\ntime = 0.3\nfactor = 2.0\n',
+             r"stiffness_step.time = 0.3 is not within the horizon"),
+            ('[scenario.stiffness_step]\ntime = 0.1\nfactor = 2.0\naxes = [2]\n',
+             r"stiffness_step: with_stiffness_step axes must be indices in \[0, 1\]"),
+            ('[scenario.stiffness_step]\ntime = 0.1\nfactor = -2.0\n',
+             r"stiffness_step.factor must be >= 0")):
         (tmp_path / "t.csv").write_text("t,x\n0,0\n0.0001,0\n")
         bad = tmp_path / "bad.toml"
         bad.write_text('[machine]\nname = "bilateral"\n[scenario]\nhorizon = 0.3\n' + text
                        if "scenario" in text else '[machine]\nname = "bilateral"\n' + text)
         with pytest.raises(ValueError, match=match):
             study.load(bad)
+
+
+def test_the_hybrid_deviation_criterion_and_its_gradient(machine, pair_models):
+    """`hybrid_deviation` (a tuning criterion) is `transparency`'s largest deviation on the
+    same grid, its gradient in the force gains matches central differences (float64; the free
+    pair's singular fixed-point system must not put NaN into it), and it bounds the tuner."""
+    from fsmc.tuning import constraints as cons
+
+    pl, ctrl, lin = pair_models[False]
+    band = (0.1, 10.0)
+    want = fsmc.analysis.transparency(lin, np.geomspace(*band, 32)).max_deviation
+    got = float(fsmc.analysis.hybrid_deviation(pl, machine.gains, ctrl, band=band, points=32))
+    assert got == pytest.approx(want, rel=1e-12)
+    assert got > 1.0  # H11 of the 0.5 kg virtual mass at 10 Hz, over 10 N s/m: about 3
+
+    def of(s):
+        g = machine.gains.replace(Gamma=machine.gains.Gamma * s, K_f=machine.gains.K_f * s)
+        return fsmc.analysis.hybrid_deviation(pl, g, ctrl, band=band, points=32)
+
+    grad = float(jax.grad(of)(1.0))
+    h = 1e-5
+    fd = float((of(1.0 + h) - of(1.0 - h)) / (2 * h))
+    assert np.isfinite(grad) and grad < 0  # stronger force gains: a lighter virtual mass
+    assert grad == pytest.approx(fd, rel=1e-6)
+    # as a constraint of the tuner (the run's environment holds the hand; H is read free)
+    c = cons.parse({"hybrid_deviation": 1.0})
+    env = machine.environment.with_operator(machine.operator)
+    pen = float(cons.penalty(pl, machine.gains, ctrl, None, c, environment=env))
+    assert pen == pytest.approx(cons.PENALTY * (got - 1.0), rel=1e-9)
+    with pytest.raises(ValueError, match=r"constraints.hybrid_deviation = -1.0 must be positive"):
+        cons.parse({"hybrid_deviation": -1.0})
 
 
 def test_hybrid_matrix_refuses_what_it_cannot_read(machine, pair_models):

@@ -50,6 +50,16 @@ def external_force(case, i, q, qd, x_h, v_h):
     return f
 
 
+def walls_at(case, k):
+    """The walls of sample k: a step in stiffness (sample, factor) multiplies every wall's
+    stiffness from that sample on, held over the sample."""
+    step = case.get("stiffness_step")
+    walls = case.get("walls0", case["walls"])
+    if step is None or k < step[0]:
+        return walls
+    return {i: (pos, k_e * step[1], c) for i, (pos, k_e, c) in walls.items()}
+
+
 def acceleration(par, case, i, q, qd, force, x_h, v_h):
     return (force - par["viscous"][i] * qd - par["coulomb"][i] * math.tanh(qd / par["v_s"])
             - external_force(case, i, q, qd, x_h, v_h)) / par["mass"][i]
@@ -97,6 +107,7 @@ def reference_loop(par, gains, J, roles, case, x_h, v_h, *, estimator, ideal_sen
     force_prev, sigma_prev, theta = np.zeros(n), None, np.zeros(n)
     z_load = np.zeros(n)  # the reaction-force observer's filtered model of the known loads
     for k in range(N):
+        case = dict(case, walls=walls_at(case, k))
         f_true = np.array([external_force(case, i, q[i], qd[i], x_h[k], v_h[k]) for i in range(n)])
         if force_sensor == "observer":
             # section 6's reaction-force observer: the DOB's estimate less the modelled loads
@@ -203,6 +214,10 @@ CASES = {
     "soft-wall-observer-dob_robot-quantised": dict(
         J=BILATERAL, hand="push", walls={1: (2e-3, 2e3, 5.0)}, estimator="dob_robot",
         ideal=False, force_sensor="observer", tol=1e-6),
+    # a wall 25 times stiffer from sample 700 on, in contact (the slave is pushed back out)
+    "stiffness-step-dob_function-quantised": dict(
+        J=BILATERAL, hand="push", walls={1: (2e-3, 2e3, 5.0)}, stiffness_step=(700, 25.0),
+        estimator="dob_function", ideal=False, tol=1e-6),
     "multilateral-two-walls-dob_function": dict(
         J=MULTILATERAL, hand="push", walls={1: (2e-3, 2e3, 5.0), 2: (2.05e-3, 2e3, 5.0)},
         estimator="dob_function", ideal=False, tol=1e-6),
@@ -220,7 +235,7 @@ def case_records(case):
                  g=np.linspace(800.0, 1100.0, n), g_v=np.full(n, 3000.0),
                  Gamma=np.where(np.arange(n) == n - 1, 0.02, 0.0),
                  K_f=np.where(np.arange(n) == n - 1, 5.0, 0.0))
-    case = dict(case, k_h=400.0, b_h=8.0)
+    case = dict(case, k_h=400.0, b_h=8.0, walls0=case["walls"])
     return n, par, roles, gains, case
 
 
@@ -242,6 +257,9 @@ def run_fsmc(case, n, par, roles, gains, x_h, v_h):
             position=[walls[i][0] if i in walls else 1.0 for i in range(n)],
             stiffness=[walls[i][1] if i in walls else 0.0 for i in range(n)],
             damping=[walls[i][2] if i in walls else 0.0 for i in range(n)])
+    if "stiffness_step" in case:
+        k0, factor = case["stiffness_step"]
+        sc = sc.with_stiffness_step(k0 * DT, factor)
     op = fsmc.Operator.create(stiffness=case["k_h"], damping=case["b_h"])
     return fsmc.simulate(plant, g, sc, controller=ctrl, environment=env, operator=op)
 
@@ -268,6 +286,10 @@ def test_simulate_matches_numpy_reference(name):
         assert ref["f_env"][:, i].max() > 0.2, f"{name}: axis {i} never presses its wall"
     assert np.abs(ref["theta"][:, -1]).max() > 0.0  # the force coordinate's loop runs
     assert np.abs(ref["q"][:, 0]).max() > 1e-3  # the master moves by millimetres
+    if "stiffness_step" in case:  # the step falls in contact: the wall's force jumps
+        k0, factor = case["stiffness_step"]
+        before, after = ref["f_env"][k0 - 1, 1], ref["f_env"][k0, 1]
+        assert before > 0.2 and after > 0.5 * factor * before, (before, after)
     if case.get("force_sensor") == "observer":  # an estimate (the nominal masses differ
         # from the true ones here), not the true force: the observer's path is the one run
         err = np.abs(ref["f_meas"] - ref["f_env"]).max() / np.abs(ref["f_env"]).max()

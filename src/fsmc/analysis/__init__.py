@@ -17,7 +17,8 @@
   `disk_margins` (loop-at-a-time and multiloop, with skew), `sigma_peaks` (of S and T),
   `delay_margin` (seconds and samples), `worst_case` over a batch of plants;
 - transparency of a bilateral pair (`fsmc.analysis.transparency`): `hybrid_matrix`
-  (Hannaford's H, ideal ``[[0, 1], [-1, 0]]``) and `transparency` (its deviation and band);
+  (Hannaford's H, ideal ``[[0, 1], [-1, 0]]``), `transparency` (its deviation and band) and
+  the criterion `hybrid_deviation` (its largest deviation over a band, for tuning);
 - comparisons of controllers and gain sets (`fsmc.analysis.compare`).
 
 Everything is JAX: differentiable in the gains, jit-able, and batched over gain sets
@@ -35,7 +36,7 @@ Example:
 
 from fsmc.analysis import compare
 from fsmc.analysis.criteria import (
-    bandwidth, gain_margin, max_pole_real, peak_sensitivity, phase_margin,
+    bandwidth, gain_margin, hybrid_deviation, max_pole_real, peak_sensitivity, phase_margin,
 )
 from fsmc.analysis.frequency import (
     Poles, complementary_sensitivity, disturbance_to_error, estimate_response, frequency_grid,
@@ -67,5 +68,5 @@ __all__ = [
     "compare",
     "DelayMargin", "DiskMargins", "SigmaPeaks", "delay_margin", "disk_margins", "input_loop",
     "input_sensitivity", "sigma_peaks", "worst_case",
-    "Transparency", "hybrid_matrix", "pair_metrics", "transparency", "virtual_mass",
+    "Transparency", "hybrid_deviation", "hybrid_matrix", "pair_metrics", "transparency", "virtual_mass",
 ]

@@ -26,6 +26,7 @@ from fsmc.analysis import robustness
 from fsmc.analysis.frequency import spectral_abscissa
 from fsmc.analysis.margins import loop_report
 from fsmc.analysis.linear import linearize
+from fsmc.analysis.transparency import IDEAL, hybrid_matrix
 from fsmc.model.controller import Controller
 
 GAIN_MARGIN_KINDS = ("increase", "decrease", "nearest")
@@ -133,3 +134,25 @@ def delay_margin(plant, gains, controller: Controller = Controller(), scenario=N
     """The delay margin at the plant input [s]."""
     model = linearize(plant, gains, controller, scenario, environment)
     return robustness.delay_margin(model, freqs).seconds
+
+
+def hybrid_deviation(plant, gains, controller: Controller = Controller(), scenario=None, *,
+                     environment=None, band=(0.1, 10.0), scale: float = 10.0, points: int = 32,
+                     master=0, slave=1):
+    """How far a bilateral pair is from transparent over ``band`` [Hz]: the largest deviation
+    of its hybrid matrix from ideal ``[[0, 1], [-1, 0]]`` on ``points`` log-spaced frequencies,
+    entry by entry as `fsmc.analysis.transparency` measures it (``|H11| / scale``,
+    ``|H12 - 1|``, ``|H21 + 1|``, ``|H22| scale``, ``scale`` in N s/m). 0 is ideal; at most
+    ``tol`` means the transparency band reaches the top of ``band``. The pair is linearised
+    without its terminations (the hand and the environment are the two ports the matrix
+    relates), so ``environment`` is not used. Differentiable in the gains."""
+    del environment  # the two-port is read between its terminals
+    lo, hi = band
+    f = jnp.geomspace(lo, hi, int(points))
+    H = hybrid_matrix(linearize(plant, gains, controller, scenario), f, master=master,
+                      slave=slave)
+    w = jnp.broadcast_to(jnp.asarray([[1.0 / scale, 1.0], [1.0, scale]]), H.shape)
+    d = H - jnp.broadcast_to(jnp.asarray(IDEAL), H.shape)
+    # |d| with a finite gradient where an entry is exactly ideal
+    dev = jnp.sqrt(jnp.real(d) ** 2 + jnp.imag(d) ** 2 + 1e-300) * w
+    return jnp.max(dev)

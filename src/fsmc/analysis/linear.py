@@ -515,11 +515,15 @@ def _linearize(plant, gains, dt, environment, at, controller, n_sub, reduce, mov
         """One Newton step on x = f(x), and the Jacobians at the x it starts from."""
         x = carry[0]
         (ax, yx), fx = jacobian(jnp.concatenate([x, u0]))
-        step = jnp.linalg.solve(eye - ax[:, :n], x - fx)
+        M, r = eye - ax[:, :n], x - fx
         # A loop with a free integrator (a bilateral pair's common-mode position without
         # operator or environment: every position is a fixed point) has a singular I - A; at
-        # such a point the residual is zero and so is the step.
-        step = jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0)
+        # such a point the residual is zero and so is the step. The solve that decides it is
+        # not differentiated, and the one that is sees a regular system either way (a solve of
+        # the singular matrix would put NaN into every gradient through the where).
+        trial = jnp.linalg.solve(jax.lax.stop_gradient(M), jax.lax.stop_gradient(r))
+        regular = jnp.all(jnp.isfinite(trial))
+        step = jnp.linalg.solve(jnp.where(regular, M, eye), jnp.where(regular, r, 0.0))
         return x - step, ax, yx
 
     # Newton's method on x = f(x); the last pass runs from the converged point, so its

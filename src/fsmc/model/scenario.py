@@ -50,6 +50,9 @@ class Scenario(Record):
     hand_path: jax.Array | None = None  # (N,) m, the operator's intended path (None: none)
     hand_velocity: jax.Array | None = None  # (N,) m/s, its velocity
     f_ext: jax.Array | None = None  # (N, n) N, measured external forces, held (None: none)
+    # (N, n) -, the environment's stiffness per sample as a factor of Environment.stiffness,
+    # held over the sample (None: constant, factor 1)
+    stiffness_scale: jax.Array | None = None
 
     @property
     def n(self) -> int:
@@ -67,7 +70,7 @@ class Scenario(Record):
     @classmethod
     def from_arrays(cls, dt, q_ref, qd_ref, qdd_ref, f_dis, *, n_sub: int = 1, q0=None,
                     qd0=None, f_ref=None, hand_path=None, hand_velocity=None,
-                    f_ext=None) -> "Scenario":
+                    f_ext=None, stiffness_scale=None) -> "Scenario":
         """A scenario from recorded or synthetic signals (no random disturbance).
 
         Signals are (N, n) arrays for a machine of n axes. ``q0``/``qd0`` default to the
@@ -76,7 +79,9 @@ class Scenario(Record):
         ``hand_velocity`` (N,) [m/s] its velocity (default: central differences of the path).
         ``f_ext`` (N, n) [N]: external forces on the axes that the force sensor measures
         (a recorded operator's force, a known load), held over each sample, in the contact
-        force's sign (positive opposes positive q); default none.
+        force's sign (positive opposes positive q); default none. ``stiffness_scale`` (N, n)
+        or (N,) [-]: the environment's stiffness at each sample as a factor of
+        `fsmc.Environment`'s (`with_stiffness_scale`); default 1 throughout.
         """
         sig = {name: coerce(v, None, f"Scenario.{name}") for name, v in
                (("q_ref", q_ref), ("qd_ref", qd_ref), ("qdd_ref", qdd_ref), ("f_dis", f_dis))}
@@ -99,11 +104,61 @@ class Scenario(Record):
                 raise ValueError(f"Scenario.f_ext must have q_ref's shape {tuple(jnp.shape(q_ref))}"
                                  f", got {tuple(jnp.shape(fe))}")
             sc = dataclasses.replace(sc, f_ext=fe)
+        if stiffness_scale is not None:
+            sc = sc.with_stiffness_scale(stiffness_scale)
         if hand_path is None:
             if hand_velocity is not None:
                 raise ValueError("Scenario.from_arrays: hand_velocity needs hand_path")
             return sc
         return sc.with_hand(hand_path, hand_velocity)
+
+    def with_stiffness_scale(self, scale) -> "Scenario":
+        """This scenario with the environment's stiffness varying over the run: ``scale``
+        (N, n) [-] (or (N,) for every axis) multiplies `fsmc.Environment.stiffness` at each
+        sample, held over the sample (inside its RK4 substeps), in the plant and in the force
+        sensor alike. The environment keeps its position, damping and mode; a sweep or an
+        ensemble over its stiffness scales the whole profile. ``None`` removes the profile.
+
+        Example (a wall that turns 25 times stiffer at 0.5 s):
+            >>> sc = fsmc.machines.bilateral.push(horizon=1.0).with_stiffness_step(0.5, 25.0)
+        """
+        if scale is None:
+            return dataclasses.replace(self, stiffness_scale=None)
+        a = coerce(scale, None, "Scenario.stiffness_scale")
+        n_steps, n = self.n_steps, self.n
+        if jnp.ndim(a) == 1 and jnp.shape(a)[0] == n_steps:
+            a = jnp.broadcast_to(a[:, None], (n_steps, n))
+        if tuple(jnp.shape(a)) != (n_steps, n):
+            raise ValueError(f"Scenario.stiffness_scale must have shape ({n_steps}, {n}) or "
+                             f"({n_steps},) (one factor per sample), got {tuple(jnp.shape(a))}")
+        if not isinstance(a, jax.core.Tracer):
+            x = np.asarray(a)
+            bad = ~(np.isfinite(x) & (x >= 0))
+            if bad.any():
+                k, i = (int(v) for v in np.argwhere(bad)[0])
+                raise ValueError(f"Scenario.stiffness_scale must be finite and >= 0; sample {k} "
+                                 f"of axis {i} is {float(x[k, i])!r}")
+        return dataclasses.replace(self, stiffness_scale=a)
+
+    def with_stiffness_step(self, time, factor, *, axes=None) -> "Scenario":
+        """This scenario with a step in the environment's stiffness: factor 1 before ``time``
+        [s] and ``factor`` [-] from the first sample at or after it, on ``axes`` (indices;
+        default every axis). A factor of 25 on a 2 kN/m wall makes it 50 kN/m from then on."""
+        t = positive_number("with_stiffness_step time", time, allow_zero=True)
+        f = positive_number("with_stiffness_step factor", factor, allow_zero=True)
+        n = self.n
+        chosen = range(n) if axes is None else axes
+        try:
+            chosen = sorted({int(i) for i in chosen})
+        except (TypeError, ValueError):
+            raise ValueError(f"with_stiffness_step axes must be axis indices, got {axes!r}") from None
+        if not chosen or chosen[0] < 0 or chosen[-1] >= n:
+            raise ValueError(f"with_stiffness_step axes must be indices in [0, {n - 1}], got {axes!r}")
+        k0 = math.ceil(t / float(self.dt) - 1e-9)
+        scale = np.ones((self.n_steps, n)) if self.stiffness_scale is None else np.array(
+            self.stiffness_scale, dtype=float)
+        scale[k0:, chosen] = scale[k0:, chosen] * float(f)
+        return self.with_stiffness_scale(scale)
 
     def with_hand(self, hand_path, hand_velocity=None) -> "Scenario":
         """This scenario with the operator's hand path (N,) [m] and velocity (N,) [m/s]

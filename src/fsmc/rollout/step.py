@@ -94,6 +94,7 @@ class Inputs(NamedTuple):
     f_ref: Lanes  # N, function-space force reference
     hand: Any = None  # (x_h, x_h') of the operator's hand, m and m/s (None: no operator)
     f_ext: Any = None  # N per axis, measured external forces (lanes; None: none)
+    stiffness_scale: Any = None  # per axis, the environment's stiffness factor (lanes; None: 1)
 
 
 class Sample(NamedTuple):
@@ -251,6 +252,9 @@ class Loop:
              for i in range(n)], axis=1)
 
         bad = _violations(plant) + _violations(gains) + _violations(scenario)
+        if scenario.stiffness_scale is not None:  # a factor >= 0 at every sample
+            sk = scenario.stiffness_scale
+            bad.append(jnp.any(~(jnp.isfinite(sk) & (sk >= 0))))
         if dyn is not None:
             bad += _violations(dyn)
             if dyn.load_mass is not None:  # a load side needs a coupling to the motor
@@ -281,7 +285,9 @@ class Loop:
             k=jnp.arange(scenario.n_steps, dtype=jnp.int32), q_ref=q, phi_ref=fm.phi(q),
             phid_ref=fm.velocity(q, qd), phidd_ref=fm.acceleration(q, qd, qdd),
             f_dis=_legs(scenario.f_dis, dtype), f_ref=_legs(scenario.f_ref, dtype), hand=hand,
-            f_ext=None if scenario.f_ext is None else _legs(scenario.f_ext, dtype))
+            f_ext=None if scenario.f_ext is None else _legs(scenario.f_ext, dtype),
+            stiffness_scale=(None if scenario.stiffness_scale is None or self.env_mode is None else
+                             _legs(scenario.stiffness_scale, dtype)))
 
     def _measure(self, p: Prepared, k, q: Lanes, extra: Lanes | None = None) -> Lanes:
         """q_meas (lane tuple) of positions q at sample k: noise (when pos_noise > 0, and the
@@ -350,7 +356,8 @@ class Loop:
         f_true = none
         if p.env is not None:
             E = p.env
-            f_true = each(self._contact, E["position"], E["stiffness"], E["damping"], s.q, s.qd)
+            f_true = each(self._contact, E["position"], self._stiffness(E, x.stiffness_scale),
+                          E["damping"], s.q, s.qd)
             if self.operator_axis is not None:
                 i = self.operator_axis
                 f_hand = envmod.hand_force(E["hand_stiffness"], E["hand_damping"], x.hand[0],
@@ -421,7 +428,7 @@ class Loop:
         applied = force if force_input is None else each(lambda a, b: a + b, force, force_input)
         if force_external is not None:  # held over the sample, like the disturbance
             f_dis = each(lambda a, b: a + b, f_dis, force_external)
-        q, qd, extra = self._integrate(p, s, applied, f_dis, x.hand)
+        q, qd, extra = self._integrate(p, s, applied, f_dis, x.hand, x.stiffness_scale)
         q_s, qd_s = self._sensed(p, q, qd, extra)
         if ctrl.ideal_sensor:
             q_meas, qd_meas = q_s, qd_s
@@ -442,14 +449,23 @@ class Loop:
     def _contact(self, position, stiffness, damping, q, qd):
         return envmod.contact(self.env_mode, self.env_width, position, stiffness, damping, q, qd)
 
-    def _integrate(self, p: Prepared, s: State, force: Lanes, f_dis: Lanes, hand=None):
+    @staticmethod
+    def _stiffness(E: dict, scale) -> Lanes:
+        """The environment's stiffness per axis this sample (times the scenario's factor)."""
+        if scale is None:
+            return E["stiffness"]
+        return each(lambda k, c: k * c, E["stiffness"], scale)
+
+    def _integrate(self, p: Prepared, s: State, force: Lanes, f_dis: Lanes, hand=None,
+                   stiffness_scale=None):
         h, axis = p.dt / self.n_sub, self.axis_of(p)
+        stiffness = None if p.env is None else self._stiffness(p.env, stiffness_scale)
 
         def one(i):
             contact = None
             if p.env is not None:
                 E = p.env
-                contact = functools.partial(self._contact, E["position"][i], E["stiffness"][i],
+                contact = functools.partial(self._contact, E["position"][i], stiffness[i],
                                             E["damping"][i])
                 if i == self.operator_axis:  # the hand's spring-damper, its path held
                     surface = contact

@@ -262,19 +262,19 @@ def check_scenario(sc: Scenario, n_axes: int | None = None) -> None:
         else:
             _check_shape("Scenario", name, v, concrete(sp.shape, width), 0)
         _check_value("Scenario", name, v, sp.rule)
-    for name in ("hand_path", "hand_velocity", "f_ext"):
+    for name in ("hand_path", "hand_velocity", "f_ext", "stiffness_scale"):
         v = getattr(sc, name)
         if v is None:
             continue
         _check_type("Scenario", name, v)
-        if name == "f_ext":
+        if name in ("f_ext", "stiffness_scale"):
             if tuple(np.shape(v)) != tuple(np.shape(sc.q_ref)):
-                raise ValueError(f"Scenario.f_ext must have q_ref's shape "
+                raise ValueError(f"Scenario.{name} must have q_ref's shape "
                                  f"{tuple(np.shape(sc.q_ref))}, got {tuple(np.shape(v))}")
         elif tuple(np.shape(v)) != (n,) and n is not None:
             raise ValueError(f"Scenario.{name} must have shape ({n},), one value per sample of "
                              f"q_ref, got {tuple(np.shape(v))}")
-        _check_value("Scenario", name, v, "any")
+        _check_value("Scenario", name, v, "nonneg" if name == "stiffness_scale" else "any")
 
 
 def check_key(key) -> None:

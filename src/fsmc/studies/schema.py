@@ -61,6 +61,10 @@ number of axes. Paths are relative to the study file.
     kind = "push"              # (amplitude, frequency) or file (path: a CSV with a hand_path
     depth = 0.02               # column, optionally hand_velocity); the pair starts at its start
 
+    [scenario.stiffness_step]  # the environment's stiffness times factor from time on (on
+    time = 0.5                 # axes: indices, default all): a wall that turns stiffer
+    factor = 25.0              # within the run
+
     [gains]                    # start gains: any fsmc.Gains field, or a file
     C = 30.0
     file = "results/tune/paper/result.json"
@@ -108,7 +112,8 @@ CONTROLLER_KEYS = ("estimator", "reaching", "saturation", "ideal_sensor", "smoot
                    "function_map", "force_sensor", "contact_threshold", "dob_discretisation",
                    "delay", "sensor_location", "roles")
 SCENARIO_KEYS = ("dt", "horizon", "n_sub", "q0", "qd0", "force_reference", "reference",
-                 "disturbance", "hand")
+                 "disturbance", "hand", "stiffness_step")
+STIFFNESS_STEP_KEYS = ("time", "factor", "axes")
 OPERATOR_KEYS = ("stiffness", "damping", "axis")
 HAND_KINDS = {  # kind -> its keys with defaults (fsmc.machines.bilateral's builders)
     "push": dict(depth=0.02, duration=0.4, t0=0.05),
@@ -431,7 +436,30 @@ def scenario_table(name: str, data: dict, plant: Plant, controller: Controller,
     sc = Scenario.from_reference(ref, dt, f_dis=f_dis, f_ref=f_ref, n_sub=n_sub, q0=q0, qd0=qd0)
     if hand is not None:
         sc = sc.with_hand(*hand)
+    if "stiffness_step" in data:
+        sc = _stiffness_step(name, data["stiffness_step"], sc)
     return sc.replace(dis_std=std, dis_mix=mix, dis_hold=hold)
+
+
+def _stiffness_step(name: str, data, sc: Scenario) -> Scenario:
+    """[scenario.stiffness_step]: `Scenario.with_stiffness_step` (time [s], factor, axes)."""
+    where = f"{name}: scenario.stiffness_step"
+    _unknown(name, "scenario.stiffness_step", data, STIFFNESS_STEP_KEYS)
+    for k in ("time", "factor"):
+        if k not in data:
+            raise ValueError(f"{where}.{k} is required")
+    time = number(f"{where}.time", data["time"], lo=0.0)
+    if time >= sc.horizon:
+        raise ValueError(f"{where}.time = {time!r} is not within the horizon {sc.horizon!r} s")
+    factor = number(f"{where}.factor", data["factor"], lo=0.0)
+    axes = data.get("axes")
+    if axes is not None and (not isinstance(axes, list) or not all(
+            isinstance(a, int) and not isinstance(a, bool) for a in axes)):
+        raise ValueError(f"{where}.axes must be a list of axis indices, got {axes!r}")
+    try:
+        return sc.with_stiffness_step(time, factor, axes=axes)
+    except ValueError as err:
+        raise ValueError(f"{where}: {err}") from None
 
 
 def _hand(name: str, data, horizon: float, dt: float, base: Path):

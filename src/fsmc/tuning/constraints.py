@@ -10,6 +10,7 @@ operator's hand on its master: `loop_environment`):
     bandwidth >= limit [Hz]       max_pole_real <= limit [1/s] (negative: a decay rate)
     disk_margin >= limit (multiloop, at the plant input)   loop_disk_margin >= limit
     delay_margin_samples >= limit [samples]                delay_margin >= limit [s]
+    hybrid_deviation <= limit (a bilateral pair's hybrid matrix from ideal over 0.1-10 Hz)
 
 Each name with the suffix ``_worst`` (``disk_margin_worst``) bounds the worst case over the
 nominal plant and the two corners of the ensemble's plant spread (`corner_plants`).
@@ -34,11 +35,13 @@ BASE_KINDS = {"peak_sensitivity": "max", "gain_margin": "min", "phase_margin": "
               "bandwidth": "min", "max_pole_real": "max",
               # robustness of the multivariable loop at the plant input
               "disk_margin": "min", "loop_disk_margin": "min", "delay_margin_samples": "min",
-              "delay_margin": "min"}
+              "delay_margin": "min",
+              # transparency of a bilateral pair (its hybrid matrix over 0.1-10 Hz)
+              "hybrid_deviation": "max"}
 WORST = "_worst"  # suffix: the worst case over the corners of the ensemble's plant spread
 KINDS = {**BASE_KINDS, **{k + WORST: v for k, v in BASE_KINDS.items()}}
 POSITIVE = ("bandwidth", "phase_margin", "disk_margin", "loop_disk_margin",
-            "delay_margin_samples", "delay_margin")
+            "delay_margin_samples", "delay_margin", "hybrid_deviation")
 
 
 def parse(constraints) -> tuple[tuple[str, float], ...]:
