@@ -382,6 +382,48 @@ def test_the_hybrid_deviation_criterion_and_its_gradient(machine, pair_models):
         cons.parse({"hybrid_deviation": -1.0})
 
 
+def test_the_hybrid_deviation_as_a_term_of_the_tuners_objective():
+    """``objective=("force_error", "hybrid_deviation")`` scores each member
+    ``force_error + w * hybrid_deviation(gains)``: the tuner's member values and their
+    gradients are the metric's plus the criterion's, computed here by `fsmc.analysis` and by
+    central differences (float64)."""
+    from fsmc.studies import study
+    from fsmc.tuning import search
+    from fsmc.tuning.objectives import make_objective
+    from fsmc.tuning.problem import member_keys, training_stream
+
+    st = study.load("bilateral", horizon=0.02)
+    kw = st.common_kwargs()
+    w = 0.25
+    args = lambda objective, weights: (
+        kw["plant"], kw["gains0"], kw["scenario"], kw["controller"], kw["environment"],
+        kw["params"], objective, weights, "mean", 2, 0.1, jax.random.key(3), 2, None)
+    P, key, _ = search.setup(*args(("force_error", "hybrid_deviation"), (1.0, w)))
+    P0, _, _ = search.setup(*args("force_error", None))
+    keys = member_keys(training_stream(key), 0, 2)
+    U = np.array([[0.5, 0.5, 0.5, 0.5], [0.3, 0.7, 0.6, 0.8]])
+    crit = lambda u: fsmc.analysis.hybrid_deviation(kw["plant"], P.space.gains(u), kw["controller"])
+    want = np.asarray(P0.objective_matrix(U, keys)) + w * np.array([float(crit(u)) for u in U])[:, None]
+    np.testing.assert_allclose(P.objective_matrix(U, keys), want, rtol=1e-12)
+    f, g = P.values_and_grads(U, keys)
+    f0, g0 = P0.values_and_grads(U, keys)
+    np.testing.assert_allclose(f, want, rtol=1e-12)
+    h = 1e-6
+    for b, u in enumerate(U):
+        fd = np.array([(float(crit(u + h * e)) - float(crit(u - h * e))) / (2 * h)
+                       for e in np.eye(len(u))])
+        np.testing.assert_allclose(g[b] - g0[b], np.broadcast_to(w * fd, g0[b].shape),
+                                   rtol=1e-5, atol=1e-9)
+    rep = P.report(U[:1], keys)[0]
+    assert rep["hybrid_deviation"] == pytest.approx(float(crit(U[0])), rel=1e-12)
+    assert rep["objective"] == pytest.approx(rep["force_error"] + w * rep["hybrid_deviation"],
+                                             rel=1e-12)
+    with pytest.raises(ValueError, match=r"needs a metric .* the criteria \('hybrid_deviation',\)"):
+        make_objective("hybrid_deviation")
+    with pytest.raises(ValueError, match=r"unknown objective 'transparency'.*hybrid_deviation"):
+        make_objective(("force_error", "transparency"))
+
+
 def test_hybrid_matrix_refuses_what_it_cannot_read(machine, pair_models):
     _, _, lin = pair_models[True]
     with pytest.raises(ValueError, match=r"master must be an axis index in \[0, 1\].*got 7"):

@@ -14,6 +14,9 @@ import numpy as np
 from fsmc.rollout.evaluation import METRICS, rollout_metrics
 
 ALIASES = {"effort": "rms_force"}
+# frequency-domain criteria an objective may add (`fsmc.analysis.criteria`, smaller is better):
+# each is a property of the gain set, not of a rollout, so it adds to every member's value
+CRITERIA = ("hybrid_deviation", "peak_sensitivity", "max_pole_real")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,6 +31,9 @@ class Objective:
     # metrics (every named objective): the tuner then takes the objective and the held-out
     # report from one rollout, with one compiled program for both.
     from_metrics: Callable | None = None
+    # ((criterion, weight), ...): frequency-domain criteria of the gain set (`CRITERIA`),
+    # weighted and added to every member's value by the tuner (`fsmc.tuning.problem`)
+    criteria: tuple = ()
 
     def __call__(self, *args):
         return self.fn(*args)
@@ -100,7 +106,11 @@ def flatten_batch(rec, shape: tuple):
 
 def make_objective(objective, weights=None) -> Objective:
     """A metric name, several names with ``weights`` (sequence or dict), or a callable
-    ``Trajectory -> scalar`` (which rolls out the full trajectory)."""
+    ``Trajectory -> scalar`` (which rolls out the full trajectory). Among several names,
+    criteria of `CRITERIA` (``"hybrid_deviation"``: a bilateral pair's distance from
+    transparency) weight a property of the gain set's linearised loop, added to every
+    member's value: ``objective=("force_error", "hybrid_deviation"), weights=(1.0, 0.1)``
+    scores each member ``force_error + 0.1 * hybrid_deviation``."""
     if callable(objective) and not isinstance(objective, str):
         if weights is not None:
             raise ValueError("weights apply to metric names, not to a callable objective")
@@ -116,21 +126,30 @@ def make_objective(objective, weights=None) -> Objective:
         raise ValueError(f"weights has {len(ws)} entries for {len(names)} objectives {names}")
     names = tuple(ALIASES.get(n, n) for n in names)
     for n in names:
-        if n not in METRICS:
-            raise ValueError(f"unknown objective {n!r}; choose from {METRICS + tuple(ALIASES)} or a callable")
+        if n not in METRICS and n not in CRITERIA:
+            raise ValueError(f"unknown objective {n!r}; choose from {METRICS + tuple(ALIASES)}, "
+                             f"the criteria {CRITERIA} beside a metric, or a callable")
     for w in ws:
         if not (math.isfinite(w) and w >= 0):
             raise ValueError(f"objective weights must be finite and >= 0, got {w!r}")
     if not any(w > 0 for w in ws):
         raise ValueError(f"at least one objective weight must be positive, got {ws}")
-    return _metric(names, ws)
+    metric = tuple((n, w) for n, w in zip(names, ws) if n in METRICS)
+    crit = tuple((n, w) for n, w in zip(names, ws) if n in CRITERIA)
+    if not any(w > 0 for _, w in metric):
+        raise ValueError(f"objective {names} needs a metric of {METRICS} with a positive weight: "
+                         f"the criteria {tuple(n for n, _ in crit)} score the gain set, not a "
+                         "rollout")
+    return _metric(tuple(n for n, _ in metric), tuple(w for _, w in metric), crit)
 
 
 @functools.lru_cache(maxsize=256)
-def _metric(names: tuple, ws: tuple) -> Objective:
-    """One `Objective` per (names, weights), so that compiled rollouts are shared."""
-    label = names[0] if len(names) == 1 and ws == (1.0,) else "+".join(f"{w:g}*{n}" for n, w in zip(names, ws))
-    return Objective(label, _metric_objective(names, ws), _metric_reduce(names, ws))
+def _metric(names: tuple, ws: tuple, criteria: tuple = ()) -> Objective:
+    """One `Objective` per (names, weights, criteria), so that compiled rollouts are shared."""
+    both = tuple(zip(names, ws)) + criteria
+    label = (names[0] if len(both) == 1 and ws == (1.0,) else
+             "+".join(f"{w:g}*{n}" for n, w in both))
+    return Objective(label, _metric_objective(names, ws), _metric_reduce(names, ws), criteria)
 
 
 def parse_risk(risk: str) -> tuple[str, float]:

@@ -188,7 +188,10 @@ class Problem:
         U = np.atleast_2d(np.asarray(U, dtype=self.dtype))
         B, E = len(U), len(keys)
         value, _ = self._rows(np.repeat(U, E, axis=0), keys, False, cols=np.tile(np.arange(E), B))
-        return value.reshape((B, E) + value.shape[1:])
+        value = value.reshape((B, E) + value.shape[1:])
+        if self.objective.criteria:  # the gain set's own criteria, added to every member
+            value = value + self.term(U)[:, None]
+        return value
 
     def loss_of(self, values: np.ndarray) -> np.ndarray:
         """Training loss log(risk) of member values (..., E); inf where any member diverged."""
@@ -243,10 +246,27 @@ class Problem:
         v, g = self._chunks("penalty_grad", U)
         return v, np.where(np.isfinite(g), g, 0.0)
 
-    def criteria(self, U) -> list[dict]:
-        """The constrained criteria of each row of U (empty dicts without constraints)."""
+    def term(self, U) -> np.ndarray:
+        """(B,) the objective's criteria term, the weighted sum of the criteria of
+        `Objective.criteria` of each row of U (0 without); not counted (an analysis)."""
         U = np.atleast_2d(U)
-        if not self.constraints:
+        if not self.objective.criteria:
+            return np.zeros(len(U))
+        return self._chunks("term", U)
+
+    def term_and_grad(self, U) -> tuple[np.ndarray, np.ndarray]:
+        """(B,) the objective's criteria term and (B, d) its gradient wrt u."""
+        U = np.atleast_2d(U)
+        if not self.objective.criteria:
+            return np.zeros(len(U)), np.zeros(U.shape)
+        v, g = self._chunks("term_grad", U)
+        return v, np.where(np.isfinite(g), g, 0.0)
+
+    def criteria(self, U) -> list[dict]:
+        """The constrained criteria and the objective's criteria of each row of U (empty
+        dicts without either)."""
+        U = np.atleast_2d(U)
+        if not (self.constraints or self.objective.criteria):
             return [{} for _ in range(len(U))]
         out = self._chunks("criteria", U)
         return [{k: float(v[b]) for k, v in out.items()} for b in range(len(U))]
@@ -255,15 +275,22 @@ class Problem:
         """(M,) objective of row m under keys[m]; counted M."""
         U = np.asarray(U, dtype=self.dtype)
         M = len(U)
-        (v,) = self.recorder.call(M, ((M,),), lambda: (self._rows(U, keys, False)[0],))
+        (v,) = self.recorder.call(M, ((M,),), lambda: (self._rows(U, keys, False)[0]
+                                                        + self.term(U),))
         return v
 
     def values_and_grads(self, U, keys) -> tuple[np.ndarray, np.ndarray]:
         """Member objectives (B, E) and their pathwise gradients wrt u (B, E, d); counted 3 x B x E."""
         U = np.asarray(U, dtype=self.dtype)
         B, E = len(U), len(keys)
-        f, g = self.recorder.call(GRADIENT_COST * B * E, ((B, E), (B, E, self.d)),
-                                  lambda: self._grad_jit(U, keys))
+        def run():
+            f, g = self._grad_jit(U, keys)
+            if not self.objective.criteria:
+                return f, g
+            t, tg = self.term_and_grad(U)
+            return np.asarray(f) + t[:, None], np.asarray(g) + tg[:, None, :]
+
+        f, g = self.recorder.call(GRADIENT_COST * B * E, ((B, E), (B, E, self.d)), run)
         return f, g
 
     # ------------------------------------------------------------ held-out (not counted)
@@ -275,7 +302,7 @@ class Problem:
         # each key with its own plant draw, as in training, or the user's plant for every key
         value, out = self._rows(np.repeat(U, H, axis=0), keys, True, plant,
                                 cols=np.tile(np.arange(H), B))
-        obj = value.reshape(B, H)
+        obj = value.reshape(B, H) + self.term(U)[:, None]
         out = {k: v.reshape(B, H) for k, v in out.items()}
         res = []
         for b in range(B):
@@ -346,6 +373,18 @@ def _build(kind, params, controller, objective, risk, spread, constraints=()):
             return f(u), jax.jacfwd(f)(u)  # (E,), (E, d): forward mode, d tangents
 
         return jax.jit(jax.vmap(one, in_axes=(0, None, None)))
+    if kind in ("term", "term_grad"):
+        from fsmc.tuning import constraints as cons
+
+        named = tuple((n, 0.0) for n, _ in objective.criteria)
+
+        def term(u, dyn):
+            plant, g0, sc, env = dyn
+            v = cons.values(plant, space_of(g0).gains(u, g0), controller, sc, named, spread, env)
+            return sum(w * v[n] for n, w in objective.criteria)
+
+        fn = jax.value_and_grad(term) if kind == "term_grad" else term
+        return jax.jit(jax.vmap(fn, in_axes=(0, None)), compiler_options=COMPILER_OPTIONS)
     if kind in ("penalty", "penalty_grad", "criteria"):
         from fsmc.tuning import constraints as cons
 
@@ -362,9 +401,11 @@ def _build(kind, params, controller, objective, risk, spread, constraints=()):
             return jax.jit(jax.vmap(jax.value_and_grad(pen), in_axes=(0, None)),
                            compiler_options=COMPILER_OPTIONS)
 
+        reported = constraints + tuple((n, 0.0) for n, _ in objective.criteria)
+
         def crit(u, dyn):
             plant, g0, sc, env = dyn
-            return cons.values(plant, space_of(g0).gains(u, g0), controller, sc, constraints,
+            return cons.values(plant, space_of(g0).gains(u, g0), controller, sc, reported,
                                spread, env)
 
         return jax.jit(jax.vmap(crit, in_axes=(0, None)), compiler_options=COMPILER_OPTIONS)
