@@ -136,6 +136,22 @@ def test_convergence_and_pareto_figures_draw_their_data():
     (nd,) = [l for l in ax.lines if l.get_label() == "non-dominated"]
     np.testing.assert_allclose(nd.get_xdata(), [2.0, 9.0])
     assert ax.get_xscale() == "log"
+    assert ax.get_ylabel() == "rms error [nm] (held-out)"
+    np.testing.assert_allclose(nd.get_ydata(), [3.0, 1.0])  # nm
+    # a bilateral study's front: the force error in N, not nanometres
+    force = {"error": "force_error", "effort": "rms_force",
+             "start": {"force_error": 1.05, "rms_force": 3.6},
+             "points": [{"force_error": 0.17, "rms_force": 4.6, "non_dominated": True},
+                        {"force_error": 1.6, "rms_force": 3.5, "non_dominated": True}]}
+    ax = tune_plots.pareto(force).axes[0]
+    (nd,) = [l for l in ax.lines if l.get_label() == "non-dominated"]
+    np.testing.assert_allclose(nd.get_ydata(), [1.6, 0.17])
+    assert ax.get_ylabel() == "force error [N] (held-out)"
+    from fsmc.app.jobs import pareto_error
+
+    assert pareto_error("force_error") == "force_error"
+    assert pareto_error(["force_error", "hybrid_deviation"]) == "force_error"
+    assert pareto_error(["rms_force", "chattering"]) == pareto_error(None) == "rms_error"
 
 
 # ---------------------------------------------------------------- trajectories and explorer

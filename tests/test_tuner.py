@@ -259,3 +259,21 @@ def test_a_constrained_run_meets_its_bound():
     r = fsmc.tune(PLANT, GAINS, SC, simulations=300, constraints={"peak_sensitivity": 1.5}, **TINY)
     assert r.holdout_after["peak_sensitivity"] <= 1.5
     assert "peak_sensitivity" in r.holdout_before
+
+
+def test_a_tuned_gain_on_the_edge_of_the_search_box_is_named():
+    """The box spans 0.1x .. 10x of the start gains (alpha: logit +- 1): an answer on its edge
+    warns, naming the gain and the way to search beyond."""
+    from fsmc.tuning.search import edge_warnings
+    from fsmc.tuning.space import Space
+
+    sp = Space.of(fsmc.paper_gains().replace(alpha=0.5), {"C": "shared", "g": "per_coordinate",
+                                                           "alpha": "shared"})
+    assert edge_warnings(sp, np.full(sp.d, 0.5)) == []
+    assert edge_warnings(sp, [0.998, 0.5, 0.5, 0.5, 0.5]) == []
+    w = edge_warnings(sp, [1.0, 0.5, 0.0, 0.5, 0.9995])
+    assert len(w) == 3
+    assert w[0].startswith("C ended on the upper edge of the search box (10x its start value)")
+    assert "start from a larger C" in w[0]
+    assert w[1].startswith("g[1] ended on the lower edge of the search box (0.1x")
+    assert w[2].startswith("alpha ended on the upper edge of the search box (logit + 1")

@@ -88,7 +88,8 @@ def _add_tune(subparsers) -> None:
                    help="comma-separated baselines at the same budget: random, cmaes, tpe "
                    "(overrides the study; 'none' for none)")
     p.add_argument("--pareto", action="store_true",
-                   help="also tune the front of RMS error against RMS force (pareto.json, pareto.png)")
+                   help="also tune the front of the error (the study objective's: the RMS error, "
+                   "or a bilateral study's force error) against RMS force (pareto.json, pareto.png)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="output folder (default: results/tune/<study name>)")
     p.add_argument("--steps", type=non_negative_int, default=None, metavar="N",

@@ -40,6 +40,14 @@ from fsmc.tuning.result import TuneResult, gains_dict, result_from_dict
 from fsmc._files import OutputDir
 
 GRID_FIELDS = tuple(Gains.specs())
+def pareto_error(objective) -> str:
+    """The error axis of a study's Pareto front: its objective's first error metric
+    (``force_error`` for a bilateral study), else ``rms_error``."""
+    names = (objective,) if isinstance(objective, str) else tuple(objective or ())
+    return next((n for n in names if n in PARETO_ERRORS), "rms_error")
+
+
+PARETO_ERRORS = ("rms_error", "max_error", "force_error")
 RUN, STAGE_TUNE, STAGE_PARETO = "checkpoint/run.json", "checkpoint/tune.json", "checkpoint/pareto.json"
 STAGE_BASELINE = "checkpoint/baseline_{}.json"
 STAGE_RANDOM = STAGE_BASELINE.format("random")
@@ -283,7 +291,8 @@ def _run_tune_study(study: Study, out: OutputDir, progress: bool, tune_plots) ->
         if saved is None:
             front = tune_pareto(**{k: v for k, v in kw.items()
                                    if k not in ("objective", "weights", "risk", "constraints")},
-                                simulations=4 * t["simulations"], progress=progress)
+                                simulations=4 * t["simulations"], progress=progress,
+                                error=pareto_error(kw.get("objective")))
             saved = json.loads(json.dumps(front.to_dict()))
             _save_stage(out, STAGE_PARETO, run, saved)
         result["pareto"] = saved

@@ -144,8 +144,27 @@ def _fingerprint(P: Problem, key, **settings) -> str:
         key=jax.random.key_data(key), **settings)
 
 
+EDGE = 1e-3  # a tuned coordinate this close to 0 or 1 sits on the edge of the search box
+
+
+def edge_warnings(space, u) -> list[str]:
+    """One warning per coordinate of ``u`` on the edge of the search box: the optimum may lie
+    beyond it (a wider range needs other start gains, since the box spans 0.1x .. 10x)."""
+    out = []
+    for label, x in zip(space.labels, np.asarray(u, dtype=float)):
+        if x <= EDGE or x >= 1.0 - EDGE:
+            low = x <= EDGE
+            where = (("logit - 1" if low else "logit + 1") if label.startswith("alpha") else
+                     ("0.1x" if low else "10x"))
+            out.append(f"{label} ended on the {'lower' if low else 'upper'} edge of the search "
+                       f"box ({where} its start value): the best value may lie beyond it; "
+                       f"start from a {'smaller' if low else 'larger'} {label} to search there")
+    return out
+
+
 def make_result(P, x_best, gains0_point, selected, trace, hold, holdout_plant, stages, warn_list):
     space = P.space
+    warn_list = list(warn_list) + edge_warnings(space, x_best)
     before, after = P.report(np.stack([gains0_point, x_best]), hold, holdout_plant)
     pts = np.asarray(trace.points) if trace.points else np.zeros((0, space.d))
     gh = {}

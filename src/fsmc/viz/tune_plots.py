@@ -257,25 +257,27 @@ def convergence(results: Mapping[str, object], title: str = "", *, curves=None) 
 
 
 def pareto(front: Mapping, title: str = "") -> Figure:
-    """A Pareto front (`fsmc.ParetoFront.to_dict()`): held-out error [nm] against effort,
-    every weighting's answer, the non-dominated ones joined, the start gains marked."""
+    """A Pareto front (`fsmc.ParetoFront.to_dict()`): held-out error (position errors in nm,
+    a force error in N) against effort, every weighting's answer, the non-dominated ones
+    joined, the start gains marked."""
     err, eff = front["error"], front["effort"]
+    scale, err_unit = (1.0, "N") if err == "force_error" else (NM, "nm")
     pts = front["points"]
     fig = Figure(figsize=(6.5, 4.5), layout="constrained")
     ax = fig.add_subplot()
     x = np.array([p[eff] for p in pts], dtype=float)
-    y = np.array([p[err] for p in pts], dtype=float) * NM
+    y = np.array([p[err] for p in pts], dtype=float) * scale
     nd = np.array([p["non_dominated"] for p in pts], dtype=bool)
     ax.plot(x[~nd], y[~nd], "x", color="0.5", label="dominated")
     order = np.argsort(x[nd])
     ax.plot(x[nd][order], y[nd][order], "o-", color="C3", label="non-dominated")
-    ax.plot([front["start"][eff]], [front["start"][err] * NM], "*", ms=12, color="C0",
+    ax.plot([front["start"][eff]], [front["start"][err] * scale], "*", ms=12, color="C0",
             label="start gains")
     unit = "N" if eff == "rms_force" else "N/sample"
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel(f"{eff.replace('_', ' ')} [{unit}] (held-out)")
-    ax.set_ylabel(f"{err.replace('_', ' ')} [nm] (held-out)")
+    ax.set_ylabel(f"{err.replace('_', ' ')} [{err_unit}] (held-out)")
     ax.set_title(title or "Accuracy against effort")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize="small")
