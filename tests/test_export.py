@@ -204,18 +204,19 @@ def test_what_cannot_be_exported_is_named(tmp_path):
     for ctrl, gains, dt, msg in bad:
         with pytest.raises(ValueError, match=msg):
             export.c_controller(m.plant, gains, ctrl, dt, tmp_path / "never")
-    # a controller field the generator does not implement (the computation delay, a later
-    # addition) is refused by name unless it keeps its default
+    # a controller field the generator does not implement (a later addition) is refused by
+    # name unless it keeps its default
     @dataclasses.dataclass(frozen=True)
     class Later(fsmc.Controller):
-        roles: tuple = ()
+        anti_windup: tuple = ()
 
     export.c_controller(m.plant, m.gains, Later(), 1e-4, tmp_path / "later")
-    with pytest.raises(ValueError, match=r"Controller.roles=\('force',\) is not written as C"):
-        export.c_controller(m.plant, m.gains, Later(roles=("force",)), 1e-4, tmp_path / "never")
-    with pytest.raises(ValueError, match=r"Controller.delay=2 is not written as C yet"):
-        export.c_controller(m.plant, m.gains, m.controller().replace(delay=2), 1e-4,
-                            tmp_path / "never")
+    with pytest.raises(ValueError, match=r"Controller.anti_windup=\('on',\) is not written as C"):
+        export.c_controller(m.plant, m.gains, Later(anti_windup=("on",)), 1e-4, tmp_path / "never")
+    # a force role needs a force loop, named as the simulator names it
+    with pytest.raises(ValueError, match=r"roles\[2\] = 'force' \(coordinate 3\)"):
+        export.c_controller(m.plant, m.gains, m.controller(roles=("motion", "motion", "force")),
+                            1e-4, tmp_path / "never")
     # the sensor's side is the plant's, not the code's: exported
     export.c_controller(m.plant, m.gains, m.controller().replace(sensor_location="load"), 1e-4,
                         tmp_path / "load")
@@ -340,3 +341,78 @@ def test_a_dense_ten_axis_map_with_unequal_manifolds_equals_the_simulator(tmp_pa
     ex = export.c_controller(plant, gains, ctrl, 1e-4, tmp_path / "c")
     assert "#define FSMC_N 10" in (tmp_path / "c" / "fsmc_controller.h").read_text()
     assert _check(export.verify(ex, sc, timing=False)).max_rel_error <= 1e-12
+
+
+DELAYED = [  # (machine, estimator, delay, float too)
+    ("paper", "dob_function", 1, True),
+    ("paper", "dob_robot", 2, False),
+    ("gantry", "previous", 3, False),
+    ("single_axis", "none", 1, False),
+]
+
+
+@needs_cc
+@pytest.mark.parametrize("machine, estimator, delay, float32", DELAYED,
+                         ids=[f"{c[0]}-{c[1]}-delay{c[2]}" for c in DELAYED])
+def test_a_computation_delay_exports_its_commands_in_flight(tmp_path, machine, estimator, delay,
+                                                            float32):
+    """`Controller(delay=d)`: the C returns each command as it computes it (the delay is the
+    hardware's) and keeps the d commands in flight for its estimator; its sample k equals the
+    simulator's force in force at k + d."""
+    m = fsmc.machines.get(machine)
+    ctrl = m.controller(estimator=estimator, delay=delay)
+    ex = export.c_controller(m, m.gains, ctrl, float(m.scenario.dt), tmp_path / "c")
+    report = export.verify(ex, first(m.scenario), key=jax.random.key(2), timing=False)
+    assert report.warnings == "" and report.ok, str(report)
+    assert report.samples == N - delay and report.max_rel_error <= 1e-12
+    header = (tmp_path / "c" / "fsmc_controller.h").read_text()
+    assert f"#define FSMC_DELAY {delay} " in header
+    assert ("fifo[FSMC_DELAY][FSMC_N]" in header) == (estimator != "none")
+    # the comparison is shifted, not trivial: unshifted, the forces differ
+    forces = np.loadtxt(tmp_path / "c" / "forces.csv", delimiter=",", skiprows=1)[:, 1:]
+    rec = np.loadtxt(tmp_path / "c" / "trajectory.csv", delimiter=",", skiprows=1)
+    names = (tmp_path / "c" / "trajectory.csv").read_text().splitlines()[0].split(",")
+    sim = rec[:, [names.index(f"F{i + 1}") for i in range(m.n)]]
+    np.testing.assert_array_equal(sim[:delay], 0.0)  # nothing in force before the first command
+    assert np.abs(forces[:-delay] - sim[:-delay]).max() > 1e-3 * np.abs(sim).max()
+    if float32:
+        with jax.enable_x64(False):
+            ex32 = export.c_controller(m, m.gains, ctrl, float(m.scenario.dt), tmp_path / "f",
+                                       float32=True)
+        r32 = export.verify(ex32, first(m.scenario), key=jax.random.key(2), timing=False)
+        assert r32.ok and r32.max_rel_error <= 1e-5, str(r32)
+
+
+BILATERAL = [("ideal", "dob_function", 0), ("observer", "dob_robot", 1)]
+
+
+@needs_cc
+@pytest.mark.parametrize("force_sensor, estimator, delay", BILATERAL,
+                         ids=[f"{c[0]}-{c[1]}-delay{c[2]}" for c in BILATERAL])
+def test_a_bilateral_pair_exports_its_force_role(tmp_path, force_sensor, estimator, delay):
+    """The bilateral pair's controller (roles motion and force): the force coordinate has no
+    position term and its loop runs at every sample. Replayed through a push into a soft wall
+    that turns 25 times stiffer, the hand's force measured by a force sensor or estimated by
+    the reaction-force observer."""
+    from fsmc.machines import bilateral
+
+    m = fsmc.machines.get("bilateral")
+    ctrl = m.controller(force_sensor=force_sensor, estimator=estimator, delay=delay)
+    sc = bilateral.push(horizon=N * 1e-4).with_stiffness_step(0.6, 25.0)
+    env = bilateral.wall(bilateral.SOFT_WALL).with_operator(m.operator)
+    ex = export.c_controller(m, m.gains, ctrl, 1e-4, tmp_path / "c")
+    assert ex.force_loop  # on with a force role
+    report = export.verify(ex, sc, environment=env, key=jax.random.key(3), timing=False)
+    assert report.warnings == "" and report.ok and report.max_rel_error <= 1e-12, str(report)
+    source = (tmp_path / "c" / "fsmc_controller.c").read_text()
+    assert "static const int FORCE_ROLE[FSMC_N] = {0, 1};" in source
+    assert "static const double C[FSMC_N] = {300.0, 0.0};" in source
+    # the force loop ran: the hand's and the wall's forces were read
+    rec = np.loadtxt(tmp_path / "c" / "trajectory.csv", delimiter=",", skiprows=1)
+    names = (tmp_path / "c" / "trajectory.csv").read_text().splitlines()[0].split(",")
+    assert rec[:, names.index("f_meas2")].max() > 50.0  # the step's wall force
+    if force_sensor == "ideal":
+        with jax.enable_x64(False):
+            ex32 = export.c_controller(m, m.gains, ctrl, 1e-4, tmp_path / "f", float32=True)
+            r32 = export.verify(ex32, sc, environment=env, key=jax.random.key(3), timing=False)
+        assert r32.ok and r32.max_rel_error <= 1e-5, str(r32)

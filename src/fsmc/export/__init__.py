@@ -7,6 +7,10 @@
   run's measurements through the compiled controller and compares its forces with the
   simulator's `Trajectory.force`, sample by sample.
 
+A computation delay (`Controller(delay=d)`) and roles (a bilateral pair's force coordinate)
+are written too: with a delay ``fsmc_step`` returns each command as it computes it and keeps
+the d commands in flight for its estimator (``FSMC_DELAY``).
+
 Example:
     >>> m = fsmc.machines.get("paper")
     >>> ex = fsmc.export.c_controller(m, m.gains, m.controller(), 1e-4, "controller")
@@ -111,7 +115,12 @@ def _seconds(dt, float32: bool) -> float:
 EXPORTED_FIELDS = ("estimator", "reaching", "saturation", "ideal_sensor", "smoothing",
                    "function_map", "force_sensor", "contact_threshold", "dob_discretisation",
                    # where the sensor sits changes the plant, not the controller's code
-                   "sensor_location")
+                   "sensor_location",
+                   # the computation delay: the commands in flight, the estimator's input
+                   "delay",
+                   # a coordinate's role: a force coordinate's sliding variable has no
+                   # position term and its force loop runs at every sample
+                   "roles")
 
 
 def check_exportable(plant: Plant, gains: Gains, controller: Controller, dt,
@@ -144,6 +153,9 @@ def check_exportable(plant: Plant, gains: Gains, controller: Controller, dt,
     fm.check_size(n, "the plant")
     _unbatched(plant, "plant", n)
     _unbatched(gains, "gains", n)
+    from fsmc.rollout.validate import check_roles
+
+    check_roles(controller, gains, n)  # a force coordinate needs a force loop, named
     return _seconds(dt, float32)
 
 
@@ -157,7 +169,8 @@ def c_controller(machine_or_plant, gains: Gains | None = None, controller: Contr
     controller's function map must be linear (a Python function cannot be written as C), and
     its sensor the quantised, filtered one (``ideal_sensor=False``). ``force_loop``: include
     eq. 13's force loop, which the simulator runs when an environment is given (it is always
-    on with ``force_sensor="observer"``); ``f_ref`` [N] its function-space force reference
+    on with ``force_sensor="observer"`` and with a coordinate in the ``"force"`` role, such as
+    a bilateral pair's common mode); ``f_ref`` [N] its function-space force reference
     (a number or n values; the state's ``f_ref`` field). ``float32``: ``float`` arithmetic
     and constants for targets without double. ``source``: the study or result that produced
     the gains, named in the files.
@@ -195,7 +208,8 @@ def c_controller(machine_or_plant, gains: Gains | None = None, controller: Contr
                       "their float64 values", UserWarning, stacklevel=2)
     if not isinstance(source, str):
         raise ValueError(f"fsmc.export: source must be a string, got {type(source).__name__}")
-    force_loop = force_loop or controller.force_sensor == "observer"
+    # the force loop is always on with the observer, and with a coordinate in the force role
+    force_loop = force_loop or controller.force_sensor == "observer" or controller.has_force_role
     try:
         fr = np.asarray(f_ref, dtype=float)
     except (TypeError, ValueError):

@@ -184,11 +184,15 @@ def constants(plant: Plant, gains: Gains, controller: Controller, dt: float, *,
         a_v = tuple(sensor.velocity_pole(g, dt_a) for g in gn["g_v"])
         to_floats = lambda lanes: tuple(float(np.asarray(v)) for v in lanes)
         per_axis = lambda f: to_floats(split(arr(getattr(plant, f))))
+        roles = controller.roles_for(n)
+        # a force coordinate has no position term (in eq. 3 and in eq. 6): its C is 0
+        C = tuple(0.0 if r == "force" else v for v, r in zip(to_floats(gn["C"]), roles))
         values = {
             "MASS_NOMINAL": (per_axis("mass_nominal"), "kg", "nominal axis mass m_n"),
             "FORCE_LIMIT": (per_axis("force_limit"), "N", "actuator limit"),
             "A_V": (to_floats(a_v), "1", "velocity filter pole exp(-g_v dt)"),
-            "C": (to_floats(gn["C"]), "1/s", "manifold position weight (eq. 3)"),
+            "C": (C, "1/s", "manifold position weight (eq. 3" +
+                  ("; 0 on a force coordinate)" if "force" in roles else ")")),
             "Q": (to_floats(gn["Q"]), "1", "manifold velocity weight (eq. 3)"),
         }
         if controller.reaching == "linear":
@@ -245,7 +249,20 @@ def _state_fields(k: Constants) -> list[tuple[str, str]]:
                    ("f_ref", "N, function-space force reference (write it to change it)")]
     if k.controller.force_sensor == "observer":
         fields.append(("z_load", "the observer's filtered model of the known loads"))
+    if _fifo(k.controller):
+        fields.append(("fifo", "N, the commands not yet in force, oldest first (the delay)"))
     return fields
+
+
+def _fifo(c: Controller) -> bool:
+    """Whether the code keeps the commands in flight: a delay and an estimator that reads the
+    command in force (without one the controller's output does not depend on them)."""
+    return bool(c.delay) and c.estimator != "none"
+
+
+def _field_decl(real: str, name: str) -> str:
+    dims = "[FSMC_DELAY][FSMC_N]" if name == "fifo" else "[FSMC_N]"
+    return f"{real} {name}{dims}"
 
 
 def _signatures(real: str) -> tuple[str, str]:
@@ -264,7 +281,9 @@ def provenance(k: Constants, gains: Gains, source: str) -> list[str]:
              f"Source: {source or 'fsmc.export.c_controller (no study named)'}",
              f"Controller: estimator={c.estimator}, reaching={c.reaching}, "
              f"saturation={c.saturation}, dob_discretisation={c.dob_discretisation}, "
-             f"force_sensor={c.force_sensor}, force loop {'on' if k.force_loop else 'off'}",
+             f"force_sensor={c.force_sensor}, force loop {'on' if k.force_loop else 'off'}"
+             + (f", delay={c.delay} samples" if c.delay else "")
+             + (f", roles={list(c.roles)}" if c.has_force_role else ""),
              f"Precision: {'float' if k.float32 else 'double'}; n = {k.n} axes; dt = {k.dt!r} s",
              "Gains:"]
     for f in Gains.specs():
@@ -272,10 +291,18 @@ def provenance(k: Constants, gains: Gains, source: str) -> list[str]:
     return lines
 
 
+DELAY_DOC = """#define FSMC_DELAY {d}        /* samples from a command's computation until the axes apply it */
+/* The computation delay is the hardware's: fsmc_step returns the command computed from this
+ * sample's measurements, to be sent at once; the axes apply it FSMC_DELAY samples later. The
+ * controller keeps the commands still in flight, and its estimator uses the one in force. */
+"""
+
+
 def header_text(k: Constants, gains: Gains, source: str) -> str:
     w = _Writer(k)
+    delay_define = DELAY_DOC.format(d=k.controller.delay) if k.controller.delay else ""
     init, step = _signatures(w.real)
-    fields = "\n".join(f"    {w.real} {name}[FSMC_N]; /* {doc} */" for name, doc in _state_fields(k))
+    fields = "\n".join(f"    {_field_decl(w.real, name)}; /* {doc} */" for name, doc in _state_fields(k))
     prov = "\n".join(" * " + ln for ln in provenance(k, gains, source))
     return f"""/*
 {prov}
@@ -290,7 +317,7 @@ def header_text(k: Constants, gains: Gains, source: str) -> str:
 
 #define FSMC_N {k.n}            /* axes */
 #define FSMC_DT {w.lit(k.dt)}          /* s */
-
+{delay_define}
 typedef struct {{
 {fields}
     int started; /* 0 until the first fsmc_step after fsmc_init */
@@ -312,6 +339,10 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
     one, zero = lit(1.0), lit(0.0)
     init_sig, step_sig = _signatures(R)
     decls = "\n".join(_array_decl(w, name, *v) for name, v in k.values.items())
+    if c.has_force_role:
+        flags = ", ".join("1" if r == "force" else "0" for r in c.roles_for(k.n))
+        decls += (f"\nstatic const int FORCE_ROLE[FSMC_N] = {{{flags}}}; /* 1: the coordinate's "
+                  "role is force (its loop runs at every sample) */")
 
     def mapping(name: str, matrix, what: str) -> str:
         rows = "\n".join(f"    y[{i}] = {e};" for i, e in enumerate(w.matvec(matrix, "x")))
@@ -322,7 +353,7 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
     maps += mapping("map_to_axes", fm.inverse_matrix, "y = inv(J) x: function space back to the axes")
 
     # fsmc_init
-    init = ["    int i;", "    for (i = 0; i < FSMC_N; ++i) {",
+    init = ["    int i, j;" if _fifo(c) else "    int i;", "    for (i = 0; i < FSMC_N; ++i) {",
             "        s->q_prev[i] = q_meas0[i];", "        s->qd_meas[i] = qd0[i];"]
     if est == "previous":
         init += [f"        s->force_prev[i] = {zero};", f"        s->sigma_prev[i] = {zero};"]
@@ -332,6 +363,8 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
         init += [f"        s->theta[i] = {zero};", "        s->f_ref[i] = F_REF0[i];"]
     if observer:
         init.append(f"        s->z_load[i] = {zero};")
+    if _fifo(c):
+        init.append(f"        for (j = 0; j < FSMC_DELAY; ++j) s->fifo[j][i] = {zero};")
     init.append("    }")
     if est == "dob_function":
         init += ["    {", f"        {R} phid0[FSMC_N];", "        map_to_function(qd0, phid0);",
@@ -344,7 +377,7 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
     if k.force_loop:
         a(f"    {R} total;")
         a("    int in_contact;")
-    a("    int i;")
+    a("    int i, j;" if _fifo(c) else "    int i;")
     if not k.force_loop or observer:
         a("    (void)f_meas;")
     a("")
@@ -384,9 +417,13 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
         a("    in_contact = total > CONTACT_THRESHOLD;")
         a("    map_to_function(f_m, f_phi);")
         a("    for (i = 0; i < FSMC_N; ++i) {")
-        a(f"        if (!in_contact) f_phi[i] = {zero};")
         theta = w.add_mul("s->theta[i]", "FSMC_DT * K_F[i]", "(s->f_ref[i] - f_phi[i])")
-        a(f"        s->theta[i] = in_contact ? {theta} : {zero};")
+        if c.has_force_role:  # a force coordinate's loop runs at every sample
+            a(f"        if (!in_contact && !FORCE_ROLE[i]) f_phi[i] = {zero};")
+            a(f"        s->theta[i] = (in_contact || FORCE_ROLE[i]) ? {theta} : {zero};")
+        else:
+            a(f"        if (!in_contact) f_phi[i] = {zero};")
+            a(f"        s->theta[i] = in_contact ? {theta} : {zero};")
         a("    }")
     a("")
     a("    /* sliding variable (eq. 3, 13), reaching law (eq. 7), desired acceleration (eq. 6) */")
@@ -439,20 +476,32 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
     else:
         a("        force[i] = f < -FORCE_LIMIT[i] ? -FORCE_LIMIT[i] : (f > FORCE_LIMIT[i] ? FORCE_LIMIT[i] : f);")
     a("    }")
+    applied = "force"
+    if _fifo(c):
+        applied = "applied"
+        a("")
+        a("    /* the computation delay: the command computed now is in force FSMC_DELAY samples")
+        a("       later; the one in force now was computed FSMC_DELAY samples ago (zeros before) */")
+        a("    for (i = 0; i < FSMC_N; ++i) {")
+        a("        applied[i] = s->fifo[0][i];")
+        a("        for (j = 0; j + 1 < FSMC_DELAY; ++j) s->fifo[j][i] = s->fifo[j + 1][i];")
+        a("        s->fifo[FSMC_DELAY - 1][i] = force[i];")
+        a("    }")
     a("")
-    a("    /* the estimator's update */")
+    a("    /* the estimator's update (with the force in force) */" if _fifo(c) else
+      "    /* the estimator's update */")
     if est == "dob_function":
-        a("    for (i = 0; i < FSMC_N; ++i) t[i] = force[i] / MASS_NOMINAL[i];")
+        a(f"    for (i = 0; i < FSMC_N; ++i) t[i] = {applied}[i] / MASS_NOMINAL[i];")
         a("    map_to_function(t, x);")
         inner = w.add_mul("x[i]", "OBS_L[i]", "phid[i]")
         a("    for (i = 0; i < FSMC_N; ++i) s->z[i] = "
           + w.mul_add("OBS_A[i]", "s->z[i]", f"OBS_B[i] * ({inner})") + ";")
     elif est == "dob_robot":
         a("    for (i = 0; i < FSMC_N; ++i) s->z[i] = "
-          + w.mul_add("OBS_A[i]", "s->z[i]", "OBS_B[i] * (force[i] + mom[i])") + ";")
+          + w.mul_add("OBS_A[i]", "s->z[i]", f"OBS_B[i] * ({applied}[i] + mom[i])") + ";")
     elif est == "previous":
         a("    for (i = 0; i < FSMC_N; ++i) {")
-        a("        s->force_prev[i] = force[i];")
+        a(f"        s->force_prev[i] = {applied}[i];")
         a("        s->sigma_prev[i] = sigma[i];")
         a("    }")
     if observer:
@@ -477,7 +526,7 @@ def source_text(k: Constants, gains: Gains, source: str) -> str:
     a("    s->started = 1;")
 
     arrays = ("qd", "phid", "t", "u", "x", "phi", "phi_ref", "phid_ref", "phidd_ref", "e", "ed",
-              "sigma", "psi", "phidd_des", "d_phi", "mom", "d_axes", "f_m", "f_phi")
+              "sigma", "psi", "phidd_des", "d_phi", "mom", "d_axes", "f_m", "f_phi", "applied")
     text = "\n".join(L)
     code = re.sub(r"/\*.*?\*/", "", text)
     used = [v for v in arrays if re.search(rf"(?<![\w>.]){v}\b", code)]

@@ -6,7 +6,10 @@ velocity estimate go to ``trajectory.csv`` in the export's folder (the record co
 `fsmc.export.harness.COLUMNS`, and the simulator's forces ``F1..Fn``); the replay program,
 built with the system's C compiler and the Makefile's flags (and, with ``sanitize``, the
 address and undefined-behaviour sanitizers), writes ``forces.csv``; the two force histories
-are compared sample by sample. Everything is written inside the export's folder.
+are compared sample by sample. Everything is written inside the export's folder. With a
+computation delay of d samples the C returns each command as it computes it, and the
+simulator's force is the command in force: the C's sample k is compared with the
+simulator's k + d (N - d samples).
 """
 
 from __future__ import annotations
@@ -190,6 +193,10 @@ def verify(export, scenario, *, key=None, environment=None, cc: str | None = Non
     if forces.shape != sim.shape:
         raise RuntimeError(f"fsmc.export.verify: the replay wrote {forces.shape} forces, the "
                            f"simulator {sim.shape}")
+    d = int(export.controller.delay)
+    if d:  # the C returns the command it computes; the simulator's force is the one in force,
+        # computed d samples earlier (its first d samples are the zeros before any command)
+        forces, sim = forces[:len(forces) - d], sim[d:]
     err = np.abs(forces - sim)
     rel = _relative(err, sim)
     size = sum(export.code_size().values())
