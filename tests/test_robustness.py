@@ -208,3 +208,55 @@ def test_margin_gradient_matches_central_differences():
           for i in range(3)]
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-9 * np.max(np.abs(fd)))
     assert np.max(np.abs(g)) > 0
+
+
+def simulate_with_unknown_delay(plant, gains, ctrl, extra: int, n_steps: int, q0):
+    """The simulator's nonlinear loop (`fsmc.rollout.step.Loop`) with ``extra`` samples of delay
+    at the plant input that the controller does not know: each sample's command is computed
+    by the step, and the force applied is the command of ``extra`` samples before (through the
+    step's unknown plant-input force). Returns q (n_steps, n)."""
+    import jax
+
+    from fsmc.rollout.step import Loop
+
+    n = plant.n
+    z = np.zeros((n_steps, n))
+    sc = fsmc.Scenario.from_arrays(1e-4, z, z, z, z, q0=q0, qd0=0.0)
+    loop = Loop.of(ctrl, sc, None)
+    p = loop.prepare(plant, gains, sc, jax.random.key(0), None)
+    s0 = loop.init(p, sc)
+    xs = loop.inputs(sc)
+
+    def body(carry, x):
+        s, fifo = carry
+        _, now = loop.step(p, s, x)  # the command this sample computes (nothing applied)
+        command = jnp.stack(now.force)
+        applied = fifo[0]  # computed `extra` samples ago (zeros before)
+        new, _ = loop.step(p, s, x, force_input=tuple(applied - command))
+        return (new, jnp.concatenate([fifo[1:], command[None]])), jnp.stack(s.q)
+
+    fifo0 = jnp.zeros((extra, n))
+    _, q = jax.lax.scan(body, (s0, fifo0), xs)
+    return np.asarray(q)
+
+
+def test_delay_margin_by_simulation():
+    """The delay margin in samples, checked on the nonlinear simulator in its linear regime
+    (no quantiser, no Coulomb friction, no gravity, a micrometre start offset): with floor(margin)
+    samples of unknown delay at the plant input the loop settles, with one more it grows."""
+    plant = fsmc.paper_plant().replace(quantum=0.0, coulomb=0.0, gravity_load=0.0,
+                                       force_limit=1e6, **REAL)
+    gains = fsmc.paper_gains()  # margin 17.27 samples here (C 100, D 200: 6.99, too near 7)
+    ctrl = fsmc.Controller()
+    margin = float(an.delay_margin(an.linearize(plant, gains, controller=ctrl)).samples)
+    d = int(np.floor(margin))
+    assert 1 <= d < 60 and 0.1 < margin - d < 0.9, margin  # not at an integer: a clear verdict
+    n_steps = 60_000
+    q0 = np.array([1e-6, -0.5e-6, 0.8e-6])
+    envelope = {}
+    for extra in (d, d + 1):
+        q = simulate_with_unknown_delay(plant, gains, ctrl, extra, n_steps, q0)
+        early = np.abs(q[n_steps // 10: n_steps // 5]).max()
+        late = np.abs(q[-n_steps // 10:]).max()
+        envelope[extra] = late / early
+    assert envelope[d] < 0.5 and envelope[d + 1] > 2.0, (margin, envelope)
