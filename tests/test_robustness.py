@@ -9,6 +9,9 @@ with an actuator lag and a computation delay.
 
 from __future__ import annotations
 
+import importlib.util
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -159,8 +162,8 @@ def test_errors_name_the_value():
     lin = model("unequal-legs")
     with pytest.raises(ValueError, match="skew"):
         an.disk_margins(lin, skew=float("nan"))
-    with pytest.raises(ValueError, match="opening"):
-        lin.to_control(opening="output")
+    with pytest.raises(ValueError, match=r"opening must be one of \('input', 'output'\)"):
+        lin.to_control(opening="sensor")
     bare = an.LinearModel.from_matrices(np.eye(2) * 0.5, np.eye(2), np.eye(2), np.zeros((2, 2)), 1e-3)
     with pytest.raises(ValueError, match="f_in"):
         an.disk_margins(bare)
@@ -179,12 +182,27 @@ def test_constraints_on_the_margins():
     tight = cons.parse({"disk_margin": dm * 1.1})
     np.testing.assert_allclose(float(cons.penalty(plant, gains, fsmc.Controller(), sc, tight)),
                                cons.PENALTY * 0.1 / 1.1, rtol=1e-6)
-    # the worst case over the spread's corners is no better than the nominal plant
+    # the worst case over the ensemble's plants (the nominal plant, the spread's two corners
+    # and draws of the ensemble's distribution) is the minimum over those plants, each
+    # linearised on its own here
     worst = cons.values(plant, gains, fsmc.Controller(), sc,
                         cons.parse({"loop_disk_margin_worst": 0.5}), spread=0.3)
     nominal = cons.values(plant, gains, fsmc.Controller(), sc,
                           cons.parse({"loop_disk_margin": 0.5}))
     assert float(worst["loop_disk_margin_worst"]) <= float(nominal["loop_disk_margin"])
+    plants = cons.worst_plants(plant, 0.3)
+    count = cons.ENSEMBLE_DRAWS + 3
+    assert np.shape(plants.mass) == (count, 3)
+    each = []
+    for k in range(count):
+        p_k = jax.tree_util.tree_map(lambda a: a[k], plants)
+        each.append(float(np.min(an.disk_margins(an.linearize(p_k, gains, scenario=sc),
+                                                 multiloop=False).loop_at_a_time)))
+    np.testing.assert_allclose(float(worst["loop_disk_margin_worst"]), min(each), rtol=1e-9)
+    ratio = np.asarray(plants.mass) / np.asarray(plant.mass)
+    np.testing.assert_allclose(ratio[1], 0.7)  # a corner
+    np.testing.assert_allclose(ratio[2], 1.3)
+    assert np.all((ratio[3:] >= 0.7) & (ratio[3:] <= 1.3)) and np.ptp(ratio[3:]) > 0.1
     for bad in ({"disk_margin": 2.5}, {"delay_margin_samples": -1.0}, {"disk_margins": 0.4}):
         with pytest.raises(ValueError, match="constraints"):
             cons.parse(bad)
@@ -260,3 +278,51 @@ def test_delay_margin_by_simulation():
         late = np.abs(q[-n_steps // 10:]).max()
         envelope[extra] = late / early
     assert envelope[d] < 0.5 and envelope[d + 1] > 2.0, (margin, envelope)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_output_disk_margins_match_python_control(name):
+    """At the plant output (the position sensors): loop at a time to 1e-6 of python-control's
+    `disk_margins` on the exported output loop, multiloop at its worst frequency to 1e-5.
+    A closed form: the axes are independent (the plant is diagonal: only the controller and
+    the map couple them), and a diagonal plant commutes with a diagonal perturbation, so the
+    output margins equal the input margins, loop at a time and multiloop, although the
+    output loop L_o = P K is not the input loop L_i = K P."""
+    plant, ctrl = CASES[name]
+    # unequal gains per coordinate: the controller couples the axes (with equal gains its
+    # force is k M_n q, diagonal, and the two loops would be the same transfer)
+    gains = fsmc.paper_gains().replace(C=[30.0, 60.0, 90.0], D=[50.0, 100.0, 150.0],
+                                       g=[500.0, 700.0, 900.0])
+    lin = an.linearize(plant, gains, controller=ctrl)
+    dm = an.disk_margins(lin, freqs=FREQS, opening="output", refine=len(FREQS))
+    assert dm.opening == "output"
+    w = 2 * np.pi * FREQS
+    for i in range(3):
+        one = lin.select(inputs=(f"noise[{i}]",), outputs=(f"sensed[{i}]",))
+        theirs = control.disk_margins(one.to_control(opening="output"), w, returnall=True)[0]
+        np.testing.assert_allclose(np.asarray(dm.alpha_loop[:, i]), theirs, rtol=1e-6)
+    if importlib.util.find_spec("slycot") is not None:
+        theirs = control.disk_margins(lin.to_control(opening="output"), w, returnall=True)[0]
+        assert abs(float(dm.multiloop) - theirs.min()) <= 1e-5 * theirs.min()
+    assert float(dm.multiloop) <= float(np.min(dm.loop_at_a_time)) * (1 + 1e-9)
+    at_input = an.disk_margins(lin, freqs=FREQS, refine=len(FREQS))
+    np.testing.assert_allclose(np.asarray(dm.alpha_loop), np.asarray(at_input.alpha_loop),
+                               rtol=1e-9)
+    np.testing.assert_allclose(float(dm.multiloop), float(at_input.multiloop), rtol=1e-9)
+    H_in = np.asarray(rb.loop_transfer(lin, FREQS[::50], "input"))
+    H_out = np.asarray(rb.loop_transfer(lin, FREQS[::50], "output"))
+    assert np.abs(H_in - H_out).max() > 1e-3 * np.abs(H_in).max()  # not the same loop
+    peaks = an.sigma_peaks(lin, freqs=FREQS, opening="output")
+    L = lin.to_control(opening="output")
+    S = control.ss([], [], [], np.eye(3), L.dt).feedback(L)
+    mag = [np.linalg.svd(S(np.exp(1j * 2 * np.pi * f * 1e-4)), compute_uv=False)[0] for f in FREQS]
+    np.testing.assert_allclose(float(peaks.s_peak), max(mag), rtol=1e-6)
+
+
+def test_output_margins_need_the_sensor():
+    lin = an.linearize(fsmc.paper_plant(), fsmc.paper_gains(),
+                       controller=fsmc.Controller(ideal_sensor=True))
+    with pytest.raises(ValueError, match=r"plant output needs the position sensor.*ideal_sensor"):
+        an.disk_margins(lin, opening="output")
+    with pytest.raises(ValueError, match=r"opening must be one of \('input', 'output'\)"):
+        an.disk_margins(lin, opening="sensor")

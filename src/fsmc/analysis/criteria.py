@@ -103,8 +103,9 @@ def disk_margin(plant, gains, controller: Controller = Controller(), scenario=No
                 multiloop: bool = True, skew: float = 0.0, freqs=None):
     """The disk margin at the plant input (`fsmc.analysis.robustness`): multiloop (every
     input channel perturbed at once; default) or the smallest loop-at-a-time margin
-    (``multiloop=False``). 0 for an unstable loop. Differentiable in the gains (the mu bound's
-    D-scaling iterations are differentiated through)."""
+    (``multiloop=False``). 0 for an unstable loop. Differentiable in the gains: the mu
+    bound's derivative is that of sigma_max(D M D^-1) at the D-scaling found (the envelope
+    theorem), finite also where the coordinates' loops are alike (repeated singular values)."""
     dm = robustness.disk_margins(linearize(plant, gains, controller, scenario, environment),
                                  skew=skew, freqs=freqs, multiloop=multiloop)
     return dm.multiloop if multiloop else jnp.min(dm.loop_at_a_time)

@@ -42,7 +42,10 @@ Outputs: ``error[c]`` [m] (``phi(q) - phi_ref`` of the true state, the simulator
 the delay), ``d_hat[i]`` [N] (the
 DOB's estimate per leg; zero rows for "previous" and "none") and ``u[c]`` [m/s^2] (the applied
 force in function space, ``J F / mass_nominal``: the controller's output at the plant input
-seen in function coordinates, used for the loop-at-a-time sensitivities) and ``velocity[i]`` [m/s] (the true axis velocity).
+seen in function coordinates, used for the loop-at-a-time sensitivities), ``velocity[i]`` [m/s] (the true axis velocity) and ``sensed[i]``
+[m] (the position the sensor reads at the end of the sample, the motor or the load side,
+before the noise input and the quantiser: with ``noise[i]``, the loop's output break point;
+``H = sensed / noise`` is ``-(I + L)^-1 L`` for the loop transfer ``L`` at the plant output).
 The machine has n
 axes (n read from the plant, ``plant.n``) and n function coordinates: coordinates ``c`` are
 ``z``, ``AM3``, ``BM2`` for the paper's map (eq. 26) and ``phi1 .. phin`` otherwise, axes
@@ -84,8 +87,8 @@ from fsmc.rollout.validate import check_environment, check_gains, check_plant
 DEFAULT_DT = 1e-4  # s, the paper's sample time (used when no scenario is given)
 PAPER_COORDINATES = ("z", "AM3", "BM2")  # eq. 26's coordinates, as signal names
 INPUT_GROUPS = ("f_dis", "d_phi", "noise", "ref", "ref_vel", "ref_acc", "f_in", "f_ext")
-OUTPUT_GROUPS = ("error", "force", "d_hat", "u", "velocity")
-PER_AXIS = frozenset({"f_dis", "noise", "force", "d_hat", "f_in", "f_ext", "velocity"})
+OUTPUT_GROUPS = ("error", "force", "d_hat", "u", "velocity", "sensed")
+PER_AXIS = frozenset({"f_dis", "noise", "force", "d_hat", "f_in", "f_ext", "velocity", "sensed"})
 # (the other groups: per coordinate)
 NEWTON_STEPS = 4  # Newton iterations to the fixed point before the one that linearises there
 
@@ -227,7 +230,9 @@ class LinearModel:
         ``opening="input"``: instead, the loop transfer ``L`` at the plant input (square,
         from the input channels to minus the commands, negative feedback: ``L = (I + H)^-1
         - I`` with ``H`` the closed loop from ``f_in`` to ``force``), the system
-        ``control.disk_margins`` and ``control.stability_margins`` take.
+        ``control.disk_margins`` and ``control.stability_margins`` take; ``opening="output"``
+        the loop transfer at the plant output, the position sensors (``H`` from ``noise`` to
+        ``sensed``; a model with the sensor, ``ideal_sensor=False``).
         A batch of models needs ``index``, the position in the batch. Needs the optional
         dependency python-control (``pip install "fsmc[control]"``).
         """
@@ -244,18 +249,17 @@ class LinearModel:
                                  f"{self.batch_shape}; pass index=(i, ...) to pick one")
             A, B, C, D, dt = (x[tuple(index)] for x in (A, B, C, D, dt))
         if opening is not None:
-            if opening != "input":
-                raise ValueError(f"LinearModel.to_control: opening must be 'input' or None, "
-                                 f"got {opening!r}")
-            if not self.names("f_in"):
-                raise ValueError("LinearModel.to_control(opening='input') needs the plant-input "
-                                 "channels f_in (a model from fsmc.linearize)")
-            from fsmc.analysis.robustness import loop_state_space
+            from fsmc.analysis.robustness import OPENINGS, check_opening, loop_state_space
 
+            if opening not in OPENINGS:
+                raise ValueError(f"LinearModel.to_control: opening must be one of {tuple(OPENINGS)} "
+                                 f"or None, got {opening!r}")
             one = dataclasses.replace(self, A=A, B=B, C=C, D=D, dt=dt)
-            La, Lb, Lc, Ld = loop_state_space(one)
-            return control.ss(La, Lb, Lc, Ld, float(dt), inputs=list(self.names("f_in")),
-                              outputs=[f"L{name[len('f_in'):]}" for name in self.names("f_in")])
+            check_opening(one, opening, "LinearModel.to_control")
+            La, Lb, Lc, Ld = loop_state_space(one, opening)
+            ins = OPENINGS[opening][0]
+            return control.ss(La, Lb, Lc, Ld, float(dt), inputs=list(self.names(ins)),
+                              outputs=[f"L{name[len(ins):]}" for name in self.names(ins)])
         return control.ss(A, B, C, D, float(dt), inputs=list(self.inputs),
                           outputs=list(self.outputs), states=list(self.states))
 
@@ -499,8 +503,9 @@ def _linearize(plant, gains, dt, environment, at, controller, n_sub, reduce, mov
                                 force_input=f_in, force_external=f_ext)
         error = each(lambda a, b: a - b, fm.phi(sample.q), inputs.phi_ref)
         u_phi = fm.to_function(q_op, each(lambda f, mi: f / mi, sample.force, mn))
+        sensed, _ = loop._sensed(p, new.q, new.qd, new.extra)
         y = jnp.concatenate([jnp.stack(t) for t in (error, sample.force, sample.d_hat, u_phi,
-                                                     sample.qd)])
+                                                     sample.qd, sensed)])
         return ravel_pytree(project(new))[0] - shift, y
 
     u0 = jnp.zeros((m,), dtype)

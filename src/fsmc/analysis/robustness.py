@@ -1,5 +1,11 @@
-"""Robustness of the multivariable loop at the plant input: disk margins, the peak singular
-values of S and T, and the delay margin.
+"""Robustness of the multivariable loop at the plant input (and output): disk margins, the
+peak singular values of S and T, and the delay margin.
+
+At the plant output (``opening="output"``) the loop is broken at the position sensors: the
+input ``noise`` perturbs each sensor's reading and the output ``sensed`` is what the sensor
+reads, so ``H = sensed / noise = -(I + L_o)^-1 L_o`` and the same formulas give the output
+disk margins (a gain and phase change of each measurement). The delay margin is the plant
+input's.
 
 The loop is broken at the plant input, at the force in force (after the computation delay,
 before the actuator lag): the linearised loop's input ``f_in`` adds a force there that the
@@ -57,18 +63,56 @@ from fsmc.analysis.linear import LinearModel
 REFINE = 24  # frequencies at which disk_margins minimises the D-scaling fully
 MU_STEPS = 60  # iterations of the D-scaling minimisation per frequency
 MU_SHARPNESS = (2.0, 8.0, 32.0, 128.0)  # continuation of the smooth maximum of the singular values
+MU_POLISH = (512.0, 262144.0)  # then Newton's method, its sharpness growing between these
+MU_NEWTON_STEPS = 24
+
+
+# Where the loop is broken: the channels (input group, output group) of H = -(I + L)^-1 L.
+# "input": a force at the plant input against the command in force; "output": a perturbation
+# of the position sensors' reading against what they read (the loop's only measurement with
+# the sensor model: the controller filters its velocity from the positions).
+OPENINGS = {"input": ("f_in", "force"), "output": ("noise", "sensed")}
+
+
+def check_opening(model: LinearModel, opening: str, who: str) -> None:
+    """`ValueError` naming what is missing for the loop broken at ``opening``."""
+    if opening not in OPENINGS:
+        raise ValueError(f"{who}: opening must be one of {tuple(OPENINGS)}, got {opening!r}")
+    ins, outs = OPENINGS[opening]
+    if not model.names(ins) or not model.names(outs, "output"):
+        raise ValueError(f"{who} at the plant {opening} needs a linearised loop with the "
+                         f"channels {ins} and {outs} (a model from fsmc.linearize)")
+    if opening == "output" and not isinstance(model.B, jax.core.Tracer):
+        cols = [model.input_index(k) for k in model.names(ins)]
+        if not np.any(np.asarray(model.B)[..., cols]) and not np.any(np.asarray(model.D)[..., cols]):
+            raise ValueError(f"{who} at the plant output needs the position sensor in the loop: "
+                             "this model reads the true state (Controller(ideal_sensor=True)), "
+                             "so there is no measurement to perturb; linearise with "
+                             "ideal_sensor=False")
+
+
+def loop_transfer(model: LinearModel, freqs, opening: str = "input") -> jax.Array:
+    """``H = -(I + L)^-1 L`` at the plant ``opening`` at ``freqs`` [Hz]: complex
+    (..., n_f, n, n) (`OPENINGS`)."""
+    ins, outs = OPENINGS[opening]
+    return frequency_response(model, freqs, inputs=model.names(ins),
+                              outputs=model.names(outs, "output"))
 
 
 def input_transfer(model: LinearModel, freqs) -> jax.Array:
     """``H = force / f_in`` at ``freqs`` [Hz]: complex (..., n_f, n, n)."""
-    return frequency_response(model, freqs, inputs=model.names("f_in"),
-                              outputs=model.names("force", "output"))
+    return loop_transfer(model, freqs, "input")
+
+
+def sensitivity(model: LinearModel, freqs, opening: str = "input") -> jax.Array:
+    """``S = (I + L)^-1 = I + H`` at the plant ``opening``: complex (..., n_f, n, n)."""
+    h = loop_transfer(model, freqs, opening)
+    return h + jnp.broadcast_to(jnp.eye(h.shape[-1], dtype=h.dtype), h.shape)
 
 
 def input_sensitivity(model: LinearModel, freqs) -> jax.Array:
     """``S = (I + L)^-1 = I + H`` at the plant input: complex (..., n_f, n, n)."""
-    h = input_transfer(model, freqs)
-    return h + jnp.broadcast_to(jnp.eye(h.shape[-1], dtype=h.dtype), h.shape)
+    return sensitivity(model, freqs, "input")
 
 
 def input_loop(model: LinearModel, freqs) -> jax.Array:
@@ -78,11 +122,13 @@ def input_loop(model: LinearModel, freqs) -> jax.Array:
     return jnp.linalg.solve(s, eye) - eye
 
 
-def loop_state_space(model: LinearModel) -> tuple:
-    """``(A, B, C, D)`` of the loop transfer ``L`` at the plant input (one model): ``L = (I +
-    H)^-1 - I`` with ``H = (A, B_in, C_F, D_FF)``, realised by the inverse system and
-    balanced (a diagonal state scaling). Needs scipy (a dependency of python-control)."""
-    ins, outs = model.names("f_in"), model.names("force", "output")
+def loop_state_space(model: LinearModel, opening: str = "input") -> tuple:
+    """``(A, B, C, D)`` of the loop transfer ``L`` at the plant ``opening`` (one model):
+    ``L = (I + H)^-1 - I`` with ``H`` the closed loop between the opening's channels,
+    realised by the inverse system and balanced (a diagonal state scaling). Needs scipy (a
+    dependency of python-control)."""
+    group_in, group_out = OPENINGS[opening]
+    ins, outs = model.names(group_in), model.names(group_out, "output")
     m = model.select(ins, outs)
     A, B, C, D = (np.asarray(x, dtype=float) for x in (m.A, m.B, m.C, m.D))
     n = D.shape[0]
@@ -98,21 +144,40 @@ def loop_state_space(model: LinearModel) -> tuple:
     return A * (1.0 / t)[:, None] * t[None, :], B / t[:, None], C * t[None, :], E - np.eye(n)
 
 
-@functools.partial(jax.jit, static_argnames=("steps",))
-def mu_upper(m: jax.Array, steps: int = MU_STEPS) -> jax.Array:
+@jax.custom_jvp
+def _eigvalsh(a: jax.Array) -> jax.Array:
+    """Eigenvalues of a Hermitian matrix whose derivative stays finite where they are
+    repeated (``jnp.linalg.eigvalsh`` differentiates the eigenvectors too, and their
+    1/(w_i - w_j) turns every gradient through a repeated eigenvalue into NaN)."""
+    return jnp.linalg.eigvalsh(a)
+
+
+@_eigvalsh.defjvp
+def _eigvalsh_jvp(primals, tangents):
+    (a,), (da,) = primals, tangents
+    w, v = jnp.linalg.eigh(a)
+    return w, jnp.real(jnp.einsum("ji,jk,ki->i", v.conj(), da, v))
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "polish"))
+def mu_upper(m: jax.Array, steps: int = MU_STEPS, polish: bool = True) -> jax.Array:
     """An upper bound on the structured singular value of the complex (n, n) matrix ``m``
     for a diagonal complex perturbation: ``min_D sigma_max(D m D^-1)`` over positive diagonal
     D (log-scalings found by gradient steps on a smooth maximum of the singular values with
     increasing sharpness; the value returned is sigma_max at the scaling found, a valid bound
-    for any D)."""
+    for any D). Its derivative is that of sigma_max(D m D^-1) at the scaling found, D held
+    (the envelope theorem: exact at the minimising D), finite also where singular values
+    are repeated."""
     n = m.shape[-1]
     if n == 1:
         return jnp.abs(m[0, 0])
+    value_of = m
+    m = jax.lax.stop_gradient(m)  # the scaling is found without derivatives
 
-    def sv2(d):  # squared singular values of D m D^-1, D = diag(exp(d))
+    def sv2(d, m=m):  # squared singular values of D m D^-1, D = diag(exp(d))
         e = jnp.exp(d)
         a = m * (e[:, None] / e[None, :])
-        return jnp.linalg.eigvalsh(a.conj().T @ a)
+        return _eigvalsh(a.conj().T @ a)
 
     def smooth_max(d, t):
         s = sv2(d)
@@ -130,7 +195,7 @@ def mu_upper(m: jax.Array, steps: int = MU_STEPS) -> jax.Array:
     d = jax.lax.scan(osborne, jnp.zeros(n, jnp.real(m).dtype), None, length=20)[0]
     d = d - d[0]
     if steps == 0:  # Osborne's scaling only: a valid, slightly conservative bound
-        return jnp.sqrt(jnp.max(sv2(d)))
+        return jnp.sqrt(jnp.max(sv2(d, value_of)))
     for t in MU_SHARPNESS:
         grad = jax.grad(smooth_max)
 
@@ -143,7 +208,42 @@ def mu_upper(m: jax.Array, steps: int = MU_STEPS) -> jax.Array:
             return (jnp.where(better, x_new, x), jnp.where(better, lr * 1.2, lr * 0.5)), None
 
         d = jax.lax.scan(step, (d, jnp.asarray(0.5, d.dtype)), None, length=steps)[0][0]
-    return jnp.sqrt(jnp.max(sv2(d)))
+    if polish:
+        d = _newton_polish(m, d, sv2)
+    return jnp.sqrt(jnp.max(sv2(jax.lax.stop_gradient(d), value_of)))
+
+
+def _newton_polish(m, d, sv2):
+    """Damped Newton steps on the smooth maximum (in log form) over the n - 1 free
+    log-scalings, its sharpness raised from `MU_POLISH[0]` to `MU_POLISH[1]`: where two
+    singular values meet at
+    the optimum (the usual case) the gradient stages stop about 1e-5 short of the minimum;
+    these reach about 1e-8 (measured against slycot's AB13MD)."""
+    n = m.shape[-1]
+
+    def smooth_log_max(x, t):
+        s = sv2(jnp.concatenate([jnp.zeros(1, x.dtype), x]))
+        top = jnp.max(s)
+        return jnp.log(top) + jnp.log(jnp.sum(jnp.exp(t * (s / top - 1.0)))) / t
+
+    grad, hess = jax.grad(smooth_log_max), jax.hessian(smooth_log_max)
+    eye = jnp.eye(n - 1, dtype=d.dtype)
+    trials = jnp.asarray((1.0, 0.5, 0.25, 0.125, 0.0), d.dtype)
+    # one loop whose sharpness grows geometrically: one copy of the Newton step in the program
+    lo, hi = MU_POLISH
+    sharpness = jnp.geomspace(lo, hi, MU_NEWTON_STEPS).astype(d.dtype)
+
+    def step(x, t):
+        g, h = grad(x, t), hess(x, t)
+        dx = -jnp.linalg.solve(h + (1e-9 + 1e-6 * jnp.trace(h)) * eye, g)
+        dx = jnp.where(jnp.all(jnp.isfinite(dx)), dx, 0.0)  # a singular step: stay
+        cands = x[None, :] + trials[:, None] * dx[None, :]
+        vals = jax.vmap(lambda c: smooth_log_max(c, t))(cands)
+        vals = jnp.where(jnp.isfinite(vals), vals, jnp.inf)
+        return cands[jnp.argmin(vals)], None  # the best of a short backtracking line
+
+    x = jax.lax.scan(step, (d - d[0])[1:], sharpness)[0]
+    return jnp.concatenate([jnp.zeros(1, x.dtype), x])
 
 
 def disk_gain_phase(alpha, skew):
@@ -187,6 +287,7 @@ class DiskMargins(NamedTuple):
     freqs: jax.Array
     stable: jax.Array
     skew: float
+    opening: str = "input"  # where the loop is broken: "input" (forces) or "output" (sensors)
 
 
 def _stable(model: LinearModel) -> jax.Array:
@@ -194,9 +295,10 @@ def _stable(model: LinearModel) -> jax.Array:
     return jnp.max(jnp.abs(z)) < 1.0
 
 
-@batched("skew", "multiloop", "refine")
-def _disk(model: LinearModel, freqs, skew: float, multiloop: bool, refine: int):
-    s = input_sensitivity(model, freqs)  # (n_f, n, n)
+@batched("skew", "multiloop", "refine", "opening")
+def _disk(model: LinearModel, freqs, skew: float, multiloop: bool, refine: int,
+          opening: str = "input"):
+    s = sensitivity(model, freqs, opening)  # (n_f, n, n)
     n = s.shape[-1]
     shift = 0.5 * (skew - 1.0)
     m = s + shift * jnp.broadcast_to(jnp.eye(n, dtype=s.dtype), s.shape)
@@ -219,8 +321,11 @@ def _disk(model: LinearModel, freqs, skew: float, multiloop: bool, refine: int):
 
 
 def disk_margins(model: LinearModel, skew: float = 0.0, freqs=None, *,
-                 multiloop: bool = True, refine: int = REFINE) -> DiskMargins:
-    """Loop-at-a-time and multiloop disk margins at the plant input (module docstring).
+                 multiloop: bool = True, refine: int = REFINE,
+                 opening: str = "input") -> DiskMargins:
+    """Loop-at-a-time and multiloop disk margins at the plant input (module docstring), or
+    at the plant output with ``opening="output"`` (the position sensors' channels: a gain
+    and phase change of each sensor's reading).
 
     ``model``: a linearised loop (`fsmc.linearize`; any batch of them). ``skew``: the disk's
     skew sigma (0 balanced). ``freqs`` [Hz]: the grid (default `frequency_grid` of the
@@ -236,9 +341,10 @@ def disk_margins(model: LinearModel, skew: float = 0.0, freqs=None, *,
         >>> dm = fsmc.analysis.disk_margins(lin)
         >>> dm.loop_at_a_time, dm.multiloop, dm.multiloop_phase_deg
     """
-    if not model.names("f_in"):
+    if opening == "input" and not model.names("f_in"):
         raise ValueError("disk_margins needs a linearised loop with the plant-input channels "
                          "f_in (a model from fsmc.linearize)")
+    check_opening(model, opening, "disk_margins")
     skew = float(skew)
     if not np.isfinite(skew):
         raise ValueError(f"disk_margins: skew must be a finite number, got {skew!r}")
@@ -246,13 +352,14 @@ def disk_margins(model: LinearModel, skew: float = 0.0, freqs=None, *,
     f = frequency_grid(dt) if freqs is None else jnp.atleast_1d(jnp.asarray(freqs, model.A.dtype))
     if isinstance(refine, bool) or not isinstance(refine, int) or refine < 1:
         raise ValueError(f"disk_margins: refine must be a positive int, got {refine!r}")
-    a_loop, a_multi, stable = _disk(model, f, skew, bool(multiloop), refine)
+    a_loop, a_multi, stable = _disk(model, f, skew, bool(multiloop), refine, opening)
     lat = jnp.min(a_loop, axis=-2)
     mul = jnp.min(a_multi, axis=-1)
     lg, lp = disk_gain_phase(lat, skew)
     mg, mp = disk_gain_phase(mul, skew)
     return DiskMargins(lat, mul, lg, lp, mg, mp, f[jnp.argmin(a_loop, axis=-2)],
-                       f[jnp.argmin(a_multi, axis=-1)], a_loop, a_multi, f, stable, skew)
+                       f[jnp.argmin(a_multi, axis=-1)], a_loop, a_multi, f, stable, skew,
+                       opening)
 
 
 class SigmaPeaks(NamedTuple):
@@ -265,11 +372,13 @@ class SigmaPeaks(NamedTuple):
     t_frequency: jax.Array
 
 
-def sigma_peaks(model: LinearModel, freqs=None) -> SigmaPeaks:
-    """``max_f sigma_max(S)`` and ``max_f sigma_max(T)`` at the plant input (grid maxima)."""
+def sigma_peaks(model: LinearModel, freqs=None, *, opening: str = "input") -> SigmaPeaks:
+    """``max_f sigma_max(S)`` and ``max_f sigma_max(T)`` at the plant input (or ``opening=
+    "output"``, the position sensors) (grid maxima)."""
+    check_opening(model, opening, "sigma_peaks")
     dt = jnp.reshape(model.dt, (-1,))[0]
     f = frequency_grid(dt) if freqs is None else jnp.atleast_1d(jnp.asarray(freqs, model.A.dtype))
-    s = input_sensitivity(model, f)
+    s = sensitivity(model, f, opening)
     t = jnp.broadcast_to(jnp.eye(s.shape[-1], dtype=s.dtype), s.shape) - s
     ss = jnp.linalg.svd(s, compute_uv=False)[..., 0]
     ts = jnp.linalg.svd(t, compute_uv=False)[..., 0]
@@ -338,5 +447,6 @@ def worst_case(values, *, larger_is_better: bool = True) -> jax.Array:
 
 
 __all__ = ["DiskMargins", "DelayMargin", "SigmaPeaks", "disk_margins", "delay_margin",
-           "sigma_peaks", "input_sensitivity", "input_loop", "input_transfer",
+           "sigma_peaks", "input_sensitivity", "input_loop", "input_transfer", "OPENINGS",
+           "loop_transfer", "sensitivity", "check_opening",
            "loop_state_space", "mu_upper", "disk_gain_phase", "worst_case"]

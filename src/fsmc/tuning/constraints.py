@@ -13,7 +13,11 @@ operator's hand on its master: `loop_environment`):
     hybrid_deviation <= limit (a bilateral pair's hybrid matrix from ideal over 0.1-10 Hz)
 
 Each name with the suffix ``_worst`` (``disk_margin_worst``) bounds the worst case over the
-nominal plant and the two corners of the ensemble's plant spread (`corner_plants`).
+ensemble the run tunes over (`worst_plants`): the nominal plant, the two corners of its plant
+spread (every perturbed field at 1 - s, and at 1 + s) and `ENSEMBLE_DRAWS` draws of the
+ensemble's own distribution (`fsmc.tuning.problem.perturb_plant`, each field of each axis
+uniform in 1 +- s, from a fixed key: the same set at every evaluation, so the bound is
+deterministic and differentiable).
 
 A violation adds ``PENALTY * relative violation`` to the training loss ``log(risk)`` of the
 gain set (the relative violation of Ms = 2.2 against 2.0 is 0.1; for ``max_pole_real`` the
@@ -38,7 +42,9 @@ BASE_KINDS = {"peak_sensitivity": "max", "gain_margin": "min", "phase_margin": "
               "delay_margin": "min",
               # transparency of a bilateral pair (its hybrid matrix over 0.1-10 Hz)
               "hybrid_deviation": "max"}
-WORST = "_worst"  # suffix: the worst case over the corners of the ensemble's plant spread
+WORST = "_worst"  # suffix: the worst case over the ensemble's plants (`worst_plants`)
+ENSEMBLE_DRAWS = 8  # draws of the ensemble's distribution in the worst case
+WORST_SEED = 20260  # the fixed key of those draws (the same set in every run)
 KINDS = {**BASE_KINDS, **{k + WORST: v for k, v in BASE_KINDS.items()}}
 POSITIVE = ("bandwidth", "phase_margin", "disk_margin", "loop_disk_margin",
             "delay_margin_samples", "delay_margin", "hybrid_deviation")
@@ -72,14 +78,32 @@ def parse(constraints) -> tuple[tuple[str, float], ...]:
 
 def corner_plants(plant, spread: float) -> list:
     """The nominal plant and the two corners of the ensemble's spread: every field the
-    ensemble perturbs (`fsmc.tuning.problem.SPREAD_FIELDS`) scaled by 1 - spread and by
+    ensemble perturbs (`fsmc.tuning.problem.spread_fields`) scaled by 1 - spread and by
     1 + spread."""
-    from fsmc.tuning.problem import SPREAD_FIELDS
+    from fsmc.tuning.problem import spread_fields
 
     if spread == 0.0:
         return [plant]
-    return [plant] + [plant.replace(**{f: getattr(plant, f) * c for f in SPREAD_FIELDS})
+    fields = spread_fields(plant)
+    return [plant] + [plant.replace(**{f: getattr(plant, f) * c for f in fields})
                       for c in (1.0 - spread, 1.0 + spread)]
+
+
+def worst_plants(plant, spread: float):
+    """The plants a ``_worst`` criterion is the worst over, as one batch (leading axis):
+    `corner_plants` and `ENSEMBLE_DRAWS` draws of the ensemble's distribution
+    (`fsmc.tuning.problem.perturb_plant` with fixed keys); the nominal plant alone (no batch
+    axis) without a spread."""
+    from fsmc.tuning.problem import perturb_plant
+
+    if spread == 0.0:
+        return jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], plant)
+    keys = jax.random.split(jax.random.key(WORST_SEED), ENSEMBLE_DRAWS)
+    draws = jax.vmap(lambda k: perturb_plant(plant, k, spread))(keys)
+    corners = corner_plants(plant, spread)
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.broadcast_to(x, jnp.shape(a[0]))
+                                                           for x in a]), *corners)
+    return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), stacked, draws)
 
 
 def loop_environment(environment):
@@ -108,9 +132,9 @@ def values(plant, gains, controller, scenario, constraints, spread: float = 0.0,
     for name, _ in constraints:
         if name.endswith(WORST):
             base = name[:-len(WORST)]
-            each = jnp.stack([getattr(criteria, base)(p, gains, controller, scenario,
-                                                      environment=env)
-                              for p in corner_plants(plant, spread)])
+            crit = getattr(criteria, base)
+            each = jax.vmap(lambda p: crit(p, gains, controller, scenario, environment=env))(
+                worst_plants(plant, spread))
             out[name] = jnp.max(each) if KINDS[name] == "max" else jnp.min(each)
         else:
             out[name] = getattr(criteria, name)(plant, gains, controller, scenario,

@@ -41,12 +41,17 @@ SPREAD_FIELDS = ("mass", "viscous", "coulomb", "gravity_load")
 GRADIENT_COST = 3  # simulations per rollout whose pathwise gradient is taken
 
 
+def spread_fields(plant: Plant) -> tuple[str, ...]:
+    """The fields the ensemble perturbs: `SPREAD_FIELDS` (and a two-inertia axis's load)."""
+    return SPREAD_FIELDS + (("load_mass",) if plant.compliant else ())
+
+
 def perturb_plant(plant: Plant, key: jax.Array, spread: float) -> Plant:
     """The plant with mass, friction and gravity load (and a two-inertia axis's load mass)
     scaled by U(1-s, 1+s) per leg."""
     if spread == 0.0:
         return plant
-    fields = SPREAD_FIELDS + (("load_mass",) if plant.compliant else ())  # a load side too
+    fields = spread_fields(plant)
     keys = jax.random.split(key, len(fields))
     return plant.replace(**{
         f: getattr(plant, f) * jax.random.uniform(k, jnp.shape(plant.mass)[-1:], plant.mass.dtype,
