@@ -32,12 +32,10 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 # the one compiled (the results are the same). Earlier, with XLA's default intra-op pool of
 # two threads, serialising an executable crashed a worker in three full runs; with one thread
 # (NPROC=1 above) none crashed in the three full runs that shared a cache this way.
-if "FSMC_SUITE_JAX_CACHE" not in os.environ:
-    os.environ["FSMC_SUITE_JAX_CACHE"] = tempfile.mkdtemp(prefix="fsmc-suite-jax-cache-")
-    _OWN_CACHE = True
-else:
-    _OWN_CACHE = False
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["FSMC_SUITE_JAX_CACHE"])
+# A cache folder the caller chose (JAX_COMPILATION_CACHE_DIR already set) is used and kept.
+_OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
+if _OWN_CACHE:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="fsmc-suite-jax-cache-")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
@@ -68,4 +66,4 @@ def _release_compiled_programs():
 def pytest_unconfigure(config):
     """The process that made the run's compilation cache removes it (not an xdist worker)."""
     if _OWN_CACHE and not hasattr(config, "workerinput"):
-        shutil.rmtree(os.environ["FSMC_SUITE_JAX_CACHE"], ignore_errors=True)
+        shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)

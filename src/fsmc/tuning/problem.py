@@ -178,15 +178,9 @@ class Problem:
         U = np.asarray(U, dtype=self.dtype)
         data = np.asarray(jax.random.key_data(keys))
         data = data if cols is None else data[cols]
-        M = len(U)
-        size = ROW_BUCKET * max(1, -(-M // ROW_BUCKET))
-        take = np.minimum(np.arange(size), M - 1)  # pad by repeating the last row
         metrics = with_metrics or self.objective.from_metrics is not None
         fn = self._shared("rows_metrics" if metrics else "rows")
-        parts = [fn(U[t], data[t], plant) for t in np.split(take, size // ROW_BUCKET)]
-        value = np.concatenate([np.asarray(v) for v, _ in parts])[:M]
-        out = {k: np.concatenate([np.asarray(o[k]) for _, o in parts])[:M] for k in parts[0][1]}
-        return value, out
+        return in_chunks(lambda u, d: fn(u, d, plant), (U, data), ROW_BUCKET)
 
     def objective_matrix(self, U, keys) -> np.ndarray:
         """(B, E, ...) objective of each row of U under each member of keys; not counted."""
@@ -212,11 +206,6 @@ class Problem:
         return np.asarray(_loss_weights_fn(self.risk)(v.reshape(-1, v.shape[-1]))).reshape(v.shape)
 
     # ------------------------------------------------------------ counted evaluations
-    def _pad(self, U, multiple=8):
-        U = np.asarray(U, dtype=self.dtype)
-        pad = (-len(U)) % multiple
-        return (np.concatenate([U, np.repeat(U[-1:], pad, axis=0)]) if pad else U), len(U)
-
     def values(self, U, keys) -> np.ndarray:
         """(B, E) member objectives; counted B x E."""
         B, E = len(np.atleast_2d(U)), len(keys)
@@ -230,11 +219,7 @@ class Problem:
     def _chunks(self, kind, U):
         """``kind`` (a per-row analysis, not a rollout) over U in chunks of ``ANALYSIS_CHUNK``
         rows: one compiled shape whatever the batch (each compile takes seconds)."""
-        fn = self._shared(kind)
-        Up, B = self._pad(U, ANALYSIS_CHUNK)
-        parts = [fn(Up[i:i + ANALYSIS_CHUNK]) for i in range(0, len(Up), ANALYSIS_CHUNK)]
-        return jax.tree_util.tree_map(lambda *a: np.concatenate([np.asarray(x) for x in a])[:B],
-                                      *parts)
+        return in_chunks(self._shared(kind), (np.asarray(U, dtype=self.dtype),), ANALYSIS_CHUNK)
 
     def penalty(self, U) -> np.ndarray:
         """(B,) the constraints' penalty (`fsmc.tuning.constraints`; 0 without); not counted."""
@@ -320,6 +305,18 @@ class Problem:
         for r, c in zip(res, self.criteria(np.atleast_2d(U))):
             r.update(c)
         return res
+
+
+def in_chunks(fn: Callable, arrays: tuple, size: int):
+    """``fn(*chunk)`` over the rows of ``arrays`` (equal leading lengths M) in chunks of
+    ``size`` rows, the last padded by repeating the last row, so that one compiled shape
+    serves any M; the outputs (any pytree of arrays) concatenated on the host and cut to M."""
+    M = len(arrays[0])
+    total = size * max(1, -(-M // size))
+    take = np.minimum(np.arange(total), M - 1)
+    parts = [fn(*(a[t] for a in arrays)) for t in np.split(take, total // size)]
+    return jax.tree_util.tree_map(lambda *x: np.concatenate([np.asarray(v) for v in x])[:M],
+                                  *parts)
 
 
 _JITTED: dict = {}
