@@ -216,9 +216,8 @@ def mu_upper(m: jax.Array, steps: int = MU_STEPS, polish: bool = True) -> jax.Ar
 def _newton_polish(m, d, sv2):
     """Damped Newton steps on the smooth maximum (in log form) over the n - 1 free
     log-scalings, its sharpness raised from `MU_POLISH[0]` to `MU_POLISH[1]`: where two
-    singular values meet at
-    the optimum (the usual case) the gradient stages stop about 1e-5 short of the minimum;
-    these reach about 1e-8 (measured against slycot's AB13MD)."""
+    singular values meet at the optimum (the usual case) the gradient stages stop about 1e-5
+    short of the minimum; these reach about 1e-8 (measured against slycot's AB13MD)."""
     n = m.shape[-1]
 
     def smooth_log_max(x, t):
@@ -341,9 +340,6 @@ def disk_margins(model: LinearModel, skew: float = 0.0, freqs=None, *,
         >>> dm = fsmc.analysis.disk_margins(lin)
         >>> dm.loop_at_a_time, dm.multiloop, dm.multiloop_phase_deg
     """
-    if opening == "input" and not model.names("f_in"):
-        raise ValueError("disk_margins needs a linearised loop with the plant-input channels "
-                         "f_in (a model from fsmc.linearize)")
     check_opening(model, opening, "disk_margins")
     skew = float(skew)
     if not np.isfinite(skew):

@@ -40,16 +40,18 @@ from fsmc.tuning.result import TuneResult, gains_dict, result_from_dict
 from fsmc._files import OutputDir
 
 GRID_FIELDS = tuple(Gains.specs())
+RUN, STAGE_TUNE, STAGE_PARETO = "checkpoint/run.json", "checkpoint/tune.json", "checkpoint/pareto.json"
+STAGE_BASELINE = "checkpoint/baseline_{}.json"
+
+
 def pareto_error(objective) -> str:
     """The error axis of a study's Pareto front: its objective's first error metric
     (``force_error`` for a bilateral study), else ``rms_error``."""
+    from fsmc.tuning.pareto import ERRORS
+
     names = (objective,) if isinstance(objective, str) else tuple(objective or ())
-    return next((n for n in names if n in PARETO_ERRORS), "rms_error")
+    return next((n for n in names if n in ERRORS), "rms_error")
 
-
-PARETO_ERRORS = ("rms_error", "max_error", "force_error")
-RUN, STAGE_TUNE, STAGE_PARETO = "checkpoint/run.json", "checkpoint/tune.json", "checkpoint/pareto.json"
-STAGE_BASELINE = "checkpoint/baseline_{}.json"
 STAGE_RANDOM = STAGE_BASELINE.format("random")
 TUNE_FILES = ("result.json", "loss.png", "gains.png", "holdout.png", "convergence.png",
               "pareto.json", "pareto.png", RUN, STAGE_TUNE, STAGE_PARETO,

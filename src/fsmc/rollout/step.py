@@ -354,10 +354,10 @@ class Loop:
         # Interaction: true contact force (eq. 2) and the controller's measurement of it.
         none = tuple(jnp.zeros_like(v) for v in s.q)
         f_true = none
+        stiffness = None if p.env is None else self._stiffness(p.env, x.stiffness_scale)
         if p.env is not None:
             E = p.env
-            f_true = each(self._contact, E["position"], self._stiffness(E, x.stiffness_scale),
-                          E["damping"], s.q, s.qd)
+            f_true = each(self._contact, E["position"], stiffness, E["damping"], s.q, s.qd)
             if self.operator_axis is not None:
                 i = self.operator_axis
                 f_hand = envmod.hand_force(E["hand_stiffness"], E["hand_damping"], x.hand[0],
@@ -428,7 +428,7 @@ class Loop:
         applied = force if force_input is None else each(lambda a, b: a + b, force, force_input)
         if force_external is not None:  # held over the sample, like the disturbance
             f_dis = each(lambda a, b: a + b, f_dis, force_external)
-        q, qd, extra = self._integrate(p, s, applied, f_dis, x.hand, x.stiffness_scale)
+        q, qd, extra = self._integrate(p, s, applied, f_dis, x.hand, stiffness)
         q_s, qd_s = self._sensed(p, q, qd, extra)
         if ctrl.ideal_sensor:
             q_meas, qd_meas = q_s, qd_s
@@ -457,9 +457,9 @@ class Loop:
         return each(lambda k, c: k * c, E["stiffness"], scale)
 
     def _integrate(self, p: Prepared, s: State, force: Lanes, f_dis: Lanes, hand=None,
-                   stiffness_scale=None):
+                   stiffness: Lanes | None = None):
+        """One sample of every axis (RK4); ``stiffness``: the environment's this sample."""
         h, axis = p.dt / self.n_sub, self.axis_of(p)
-        stiffness = None if p.env is None else self._stiffness(p.env, stiffness_scale)
 
         def one(i):
             contact = None

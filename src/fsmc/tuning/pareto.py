@@ -33,6 +33,7 @@ from fsmc.tuning import search
 from fsmc.tuning.objectives import Objective
 
 EFFORTS = ("rms_force", "chattering")
+ERRORS = ("rms_error", "max_error", "force_error")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,8 +92,8 @@ def tune_pareto(plant, gains0, scenario, *, simulations: int = 16000, weightings
     search.check_count("weightings", weightings, 2)
     if effort not in EFFORTS:
         raise ValueError(f"effort must be one of {EFFORTS}, got {effort!r}")
-    if error not in ("rms_error", "max_error", "force_error"):
-        raise ValueError(f"error must be rms_error, max_error or force_error, got {error!r}")
+    if error not in ERRORS:
+        raise ValueError(f"error must be one of {ERRORS}, got {error!r}")
     lo, hi = (float(v) for v in weight_range)
     if not (0 < lo < hi and math.isfinite(hi)):
         raise ValueError(f"weight_range must be two finite numbers 0 < lo < hi, got {weight_range!r}")

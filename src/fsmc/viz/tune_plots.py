@@ -260,8 +260,10 @@ def pareto(front: Mapping, title: str = "") -> Figure:
     """A Pareto front (`fsmc.ParetoFront.to_dict()`): held-out error (position errors in nm,
     a force error in N) against effort, every weighting's answer, the non-dominated ones
     joined, the start gains marked."""
+    from fsmc.rollout.evaluation import UNITS
+
     err, eff = front["error"], front["effort"]
-    scale, err_unit = (1.0, "N") if err == "force_error" else (NM, "nm")
+    scale, err_unit = (NM, "nm") if UNITS[err] == "m" else (1.0, UNITS[err])
     pts = front["points"]
     fig = Figure(figsize=(6.5, 4.5), layout="constrained")
     ax = fig.add_subplot()
