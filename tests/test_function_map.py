@@ -282,3 +282,40 @@ def test_closed_loop_through_a_general_map_matches_plain_loop(map_name, estimato
         err = np.max(np.abs(got - want[field]) / scale)
         # same formulas in another order: differences stay at round-off (~1e-13 measured)
         assert err < 1e-9, f"{field}: relative difference {err:.2e}"
+
+
+@pytest.mark.parametrize("n", (1, 2, 3, 5, 12))
+def test_unrolled_solve_matches_lapack_with_pivoting(n):
+    """`solve_rows` (the nonlinear map's J^-1 u, elementwise over the batch) against
+    `numpy.linalg.solve` on random matrices, on matrices whose leading entries are zero (no
+    solve without row swaps) and on badly scaled rows; its gradient against jnp.linalg.solve's."""
+    import jax
+
+    from fsmc.model.function_map import solve_rows
+
+    rng = np.random.default_rng(n)
+    a = rng.normal(size=(64, n, n))
+    a[:16, :, 0] = 0.0  # first column zero in every row but one: pivoting is needed
+    a[:16, -1, 0] = 1.0
+    a[16:32] *= np.logspace(-6, 6, n)[:, None]  # rows scaled over 12 decades
+    b = rng.normal(size=(64, n))
+    rows = lambda m: tuple(tuple(m[..., r, c] for c in range(n)) for r in range(n))
+    x = np.stack(solve_rows(rows(jnp.asarray(a)), tuple(jnp.asarray(b).T)), axis=-1)
+    want = np.linalg.solve(a, b[..., None])[..., 0]
+    # backward error of a pivoted elimination: |A x - b| at the rounding of |A| |x|
+    resid = np.abs(np.einsum("kij,kj->ki", a, x) - b)
+    scale = np.einsum("kij,kj->ki", np.abs(a), np.abs(x)) + np.abs(b)
+    assert np.max(resid / scale) < 1e-13
+    cond = np.linalg.cond(a)
+    assert np.all(np.abs(x - want).max(axis=1) <= 1e-13 * cond * np.abs(want).max(axis=1))
+
+    def f(m, v):
+        return sum(jnp.sum(jnp.sin(xi)) for xi in solve_rows(rows(m), tuple(v.T)))
+
+    def g(m, v):
+        return jnp.sum(jnp.sin(jnp.linalg.solve(m, v[..., None])[..., 0]))
+
+    ga = jax.grad(f, argnums=(0, 1))(jnp.asarray(a[32:]), jnp.asarray(b[32:]))
+    gb = jax.grad(g, argnums=(0, 1))(jnp.asarray(a[32:]), jnp.asarray(b[32:]))
+    for u, v in zip(ga, gb):
+        np.testing.assert_allclose(u, v, rtol=1e-8, atol=1e-10 * float(np.abs(v).max()))

@@ -96,6 +96,39 @@ def matvec_rows(matrix: tuple[tuple[float, ...], ...], entries) -> tuple:
     return tuple(rows)
 
 
+def solve_rows(a, b) -> tuple:
+    """``x`` with ``A x = b`` for lanes: ``a`` the rows of A (n tuples of n arrays), ``b`` n
+    arrays, all of one batch shape; Gaussian elimination with partial pivoting, unrolled
+    elementwise over the batch.
+
+    The nonlinear map's control is ``J(q)^-1 u`` at every sample for every configuration: a
+    batch of small solves. `jnp.linalg.solve` runs them as LAPACK calls over the batch, which
+    XLA:CPU cannot fuse with the loop around them; the unrolled form is n^3 / 3 fused
+    multiply-adds per configuration, the same arithmetic as LAPACK's (row swaps by `where`).
+    """
+    n = len(b)
+    a = [list(r) for r in a]
+    b = list(b)
+    for k in range(n):
+        for i in range(k + 1, n):  # the largest |a[i][k]| (i >= k) to row k
+            swap = jnp.abs(a[i][k]) > jnp.abs(a[k][k])
+            a[k], a[i] = ([jnp.where(swap, x, y) for x, y in zip(a[i], a[k])],
+                          [jnp.where(swap, y, x) for x, y in zip(a[i], a[k])])
+            b[k], b[i] = jnp.where(swap, b[i], b[k]), jnp.where(swap, b[k], b[i])
+        for i in range(k + 1, n):
+            f = a[i][k] / a[k][k]
+            for j in range(k + 1, n):
+                a[i][j] = a[i][j] - f * a[k][j]
+            b[i] = b[i] - f * b[k]
+    x = [None] * n
+    for i in reversed(range(n)):
+        acc = b[i]
+        for j in range(i + 1, n):
+            acc = acc - a[i][j] * x[j]
+        x[i] = acc / a[i][i]
+    return tuple(x)
+
+
 def _both(method):
     """Let a lane-based method also take and return (..., n) arrays."""
 
@@ -236,8 +269,9 @@ class FunctionMap:
         """Solve J(q) x = u for x: function space back to leg space."""
         if self.is_linear:
             return matvec_rows(self.inverse_matrix, u)
-        solve = lambda x, b: jnp.linalg.solve(jax.jacfwd(self.phi_fn)(x), b)
-        return split(self._vec(solve, "(n),(n)->(n)")(join(q), join(u)))
+        j = self.jacobian(join(q))
+        n = len(u)
+        return solve_rows(tuple(tuple(j[..., r, c] for c in range(n)) for r in range(n)), u)
 
     def check_rank_at(self, q) -> None:
         """Raise `ValueError` if J(q) is rank-deficient (used for nonlinear maps)."""
