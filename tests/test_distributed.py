@@ -1,8 +1,10 @@
-"""`fsmc.sweep` across two processes (`jax.distributed` on loopback) equals one process.
+"""`fsmc.sweep` and `fsmc.tune` across two processes (`jax.distributed` on loopback) equal one
+process.
 
 Two local CPU processes, each with two host devices, join one `jax.distributed` cluster; the
-sweep's mesh then spans all four devices, so each process computes half of the gains axis.
-Both must return the whole result, equal to a sweep in this (single) process.
+mesh then spans all four devices, so each process computes half of every batch (the sweep's
+gains axis, the tuner's rows and gradient rows). Both must return the whole result, equal to
+the same call in this (single-device) process.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 import fsmc
 from helpers import host_devices_flags
 
-WORKER = r"""
+JOIN = r"""
 import json, sys
 import jax
 jax.config.update("jax_enable_x64", True)
@@ -29,6 +31,9 @@ jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processe
                            process_id=pid, initialization_timeout=60)
 import numpy as np
 import fsmc
+"""
+
+WORKER = JOIN + r"""
 plant = fsmc.paper_plant()
 scenario = fsmc.paper_scenario(horizon=0.02)
 gains = fsmc.batch_gains(C=np.linspace(10.0, 60.0, 6), D=np.linspace(30.0, 90.0, 6))
@@ -47,9 +52,11 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_process_sweep_equals_single_process(tmp_path):
+def _two_processes(tmp_path, code: str) -> list[dict]:
+    """Run ``code`` in two processes of one `jax.distributed` cluster (two host devices each);
+    the JSON object on each one's last stdout line."""
     script = tmp_path / "worker.py"
-    script.write_text(WORKER)
+    script.write_text(code)
     env = dict(os.environ, JAX_PLATFORMS="cpu",
                XLA_FLAGS=host_devices_flags(2))
     port = str(_free_port())
@@ -66,7 +73,11 @@ def test_two_process_sweep_equals_single_process(tmp_path):
             raise
         assert p.returncode == 0, f"worker failed:\n{stderr[-3000:]}"
         results.append(json.loads(stdout.strip().splitlines()[-1]))
+    return results
 
+
+def test_two_process_sweep_equals_single_process(tmp_path):
+    results = _two_processes(tmp_path, WORKER)
     plant = fsmc.paper_plant()
     scenario = fsmc.paper_scenario(horizon=0.02)
     gains = fsmc.batch_gains(C=np.linspace(10.0, 60.0, 6), D=np.linspace(30.0, 90.0, 6))
@@ -82,3 +93,37 @@ def test_two_process_sweep_equals_single_process(tmp_path):
         assert not np.any(r["diverged"])
     # the processes computed different gain sets: the rows are not all alike
     assert np.ptp(np.asarray(results[0]["rms_error"])[:, 0]) > 0
+
+
+TUNE = JOIN + r"""
+res = fsmc.tune(fsmc.paper_plant(), fsmc.paper_gains(), fsmc.paper_scenario(horizon=0.02),
+                controller=fsmc.Controller(estimator="dob_function"), params=("C", "D", "g"),
+                simulations=300, ensemble=4, holdout=6, key=jax.random.key(2), progress=False)
+from fsmc.tuning.problem import _JITTED
+meshes = sorted({k[1].size for k in _JITTED if len(k) > 1 and hasattr(k[1], "devices")})
+print(json.dumps({"devices": jax.device_count(), "meshes": meshes,
+                  "history": np.asarray(res.history).tolist(),
+                  "gains": res.gains_dict(), "after": res.holdout_after["objective_members"],
+                  "stages": [s["stage"] for s in res.stages], "simulations": res.simulations}))
+"""
+
+
+def test_two_process_tune_equals_single_process(tmp_path):
+    """The tuner's forward rows and its pathwise-gradient rows (the probes) split over four
+    devices in two processes: the same run, to round-off, as on this process's one device."""
+    results = _two_processes(tmp_path, TUNE)
+    want = fsmc.tune(fsmc.paper_plant(), fsmc.paper_gains(), fsmc.paper_scenario(horizon=0.02),
+                     controller=fsmc.Controller(estimator="dob_function"), params=("C", "D", "g"),
+                     simulations=300, ensemble=4, holdout=6, key=jax.random.key(2),
+                     progress=False)
+    assert jax.device_count() == 1
+    assert "probe" in [s["stage"] for s in want.stages]  # the gradient program ran
+    for r in results:
+        assert r["devices"] == 4 and r["simulations"] == want.simulations
+        assert r["meshes"] == [4]  # the tuner's rollout programs span both processes' devices
+        assert r["stages"] == [s["stage"] for s in want.stages]
+        np.testing.assert_allclose(r["history"], want.history, rtol=1e-12)
+        np.testing.assert_allclose(r["after"], want.holdout_after["objective_members"],
+                                   rtol=1e-12)
+        for k, v in want.gains_dict().items():
+            np.testing.assert_allclose(r["gains"][k], v, rtol=1e-12, err_msg=k)

@@ -38,9 +38,45 @@ def test_tiny_benchmark_writes_table_json_and_figure(tmp_path):
 @pytest.mark.parametrize("argv, match", [
     (["--budgets", "0"], "--budgets"), (["--seeds", "0"], "--seeds"),
     (["--studies", "nope"], "unknown benchmark study 'nope'"), (["--methods", "sgd"], "--methods"),
-    (["--holdout", "0"], "--holdout"),
+    (["--holdout", "0"], "--holdout"), (["--wall", "--devices", "0"], "--devices"),
+    (["--wall", "--devices", "two"], "got 'two'"), (["--wall", "--methods", "sgd"], "--methods"),
 ])
 def test_bad_options_are_refused(argv, match, capsys):
     with pytest.raises(SystemExit) as exc:
         cli.main(["bench", "--tuners"] + argv)
     assert exc.value.code == 2 and match in capsys.readouterr().err
+
+
+def test_wall_time_rows_ratios_and_scaling(tmp_path, monkeypatch):
+    """`wall_times` runs each (method, device count) in its own process; here those processes
+    are replaced by in-process `time_calls` (the same function the worker runs) labelled with
+    the device count, so that the table's ratios can be checked against its rows."""
+    from fsmc.app import bench_common
+
+    study = tmp_path / "tiny.toml"
+    study.write_text(TINY)
+    calls = []
+
+    def fake_worker(spec, devices=None):
+        calls.append((spec["task"], spec["method"], devices))
+        return dict(tuner_bench.time_calls(spec["study"], spec["method"], spec["budget"]),
+                    devices=devices)
+
+    monkeypatch.setattr(bench_common, "worker_call", fake_worker)
+    r = tuner_bench.wall_times([str(study)], [60], ["tuned", "random"], devices=(1, 2),
+                               progress=False)
+    assert sorted(calls) == sorted(("tuner_wall", m, d) for m in ("tuned", "random")
+                                   for d in (1, 2))
+    by = {(x["method"], x["devices"]): x for x in r["rows"]}
+    assert all(x["simulations"] <= 60 and x["first_s"] > 0 and x["warm_s"] > 0
+               for x in r["rows"])
+    for q in r["ratios"]:
+        assert q["against"] == "random"
+        d = q["devices"]
+        assert q["first"] == pytest.approx(by["tuned", d]["first_s"] / by["random", d]["first_s"])
+        assert q["warm"] == pytest.approx(by["tuned", d]["warm_s"] / by["random", d]["warm_s"])
+    for q in r["scaling"]:
+        m = q["method"]
+        assert q["warm"] == pytest.approx(by[m, 1]["warm_s"] / by[m, 2]["warm_s"])
+    assert len(r["ratios"]) == 2 and len(r["scaling"]) == 2
+    assert "fsmc.tune / baseline" in r["table"] and "1 -> 2 devices" in r["table"]

@@ -282,6 +282,10 @@ def _worker(spec: dict) -> None:
         # largest); rss_before_run_mb is the peak up to the end of compilation
         result = dict(batch=spec["batch"], steps=spec["steps"], rss_before_run_mb=before,
                       peak_rss_mb=_rss_mb())
+    elif spec["task"] == "tuner_wall":
+        from fsmc.app.tuner_bench import time_calls
+
+        result = time_calls(spec["study"], spec["method"], spec["budget"])
     else:
         raise ValueError(f"unknown bench task {spec['task']!r}")
     print(json.dumps(result))
@@ -418,8 +422,14 @@ def add_parser(subparsers) -> None:
     t.add_argument("--seeds", type=int, default=4, metavar="N", help="seeds per study and budget")
     t.add_argument("--studies", default=None, metavar="LIST",
                    help=f"studies (default: {','.join(__import__('fsmc.app.tuner_bench', fromlist=['x']).STUDIES)})")
-    t.add_argument("--methods", default="tuned,cmaes,tpe,random", metavar="LIST")
+    t.add_argument("--methods", default=None, metavar="LIST",
+                   help="methods (default: tuned,cmaes,tpe,random; with --wall tuned,cmaes)")
     t.add_argument("--highdim", action="store_true", help="add the 24-parameter contact study")
+    t.add_argument("--wall", action="store_true",
+                   help="instead: wall time of each method in a fresh process, first call and "
+                   "warm, per budget and device count (default study; --methods tuned,cmaes)")
+    t.add_argument("--devices", default="1,2", metavar="LIST",
+                   help="with --wall: host device counts to run on (default: %(default)s)")
     t.add_argument("--holdout", type=int, default=__import__('fsmc.app.tuner_bench', fromlist=['x']).HOLDOUT,
                    metavar="N", help="held-out keys every method is scored on (default: %(default)s)")
     p.set_defaults(func=_run_bench, parser=p)

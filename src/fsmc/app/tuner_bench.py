@@ -77,6 +77,74 @@ def run_one(st, method: str, budget: int, seed: int, holdout: int | None = None)
                 curve=curve, warnings=list(res.warnings))
 
 
+def time_calls(study: str, method: str, budget: int, seed: int = 0, calls: int = 2) -> dict:
+    """Wall time of ``calls`` identical runs of ``method`` in this process: the first includes
+    compiling (what a fresh ``fsmc tune`` costs), the later ones reuse the compiled programs."""
+    from fsmc.studies import study as fstudy
+    from fsmc.tuning.baselines import baseline
+    from fsmc.tuning.search import tune
+
+    st = fstudy.load(study_path(study))
+    walls = []
+    for _ in range(calls):
+        kw = dict(st.common_kwargs(), key=jax.random.key(seed))
+        t0 = time.perf_counter()
+        if method == "tuned":
+            res = tune(**kw, simulations=budget, estimator=st.values["tune"]["estimator"],
+                       progress=False)
+        else:
+            res = baseline(method, **kw, simulations=budget, seed=seed)
+        walls.append(time.perf_counter() - t0)
+    return dict(study=study, method=method, budget=budget, devices=jax.device_count(),
+                first_s=walls[0], warm_s=min(walls[1:]) if calls > 1 else None,
+                simulations=res.simulations, objective=res.holdout_after["objective"])
+
+
+def wall_times(studies=("paper",), budgets=(2000, 8000), methods=("tuned", "cmaes"),
+               devices=(1, 2), progress: bool = True) -> dict:
+    """``fsmc bench --tuners --wall``: each method's wall time in a fresh process per
+    (study, budget, device count), on a first call and warm (`time_calls`), with the ratios
+    of `fsmc.tune` to each baseline and each method's speed-up from the fewest devices to the
+    most."""
+    from tqdm.auto import tqdm
+
+    from fsmc.app.bench_common import worker_call
+
+    for s in studies:
+        study_path(s)
+    jobs = [(s, b, m, d) for s in studies for b in budgets for d in devices for m in methods]
+    rows = []
+    for s, b, m, d in tqdm(jobs, desc="tuner wall time", unit="process", disable=not progress):
+        rows.append(worker_call(dict(task="tuner_wall", study=s, method=m, budget=b), devices=d))
+    by = {(r["study"], r["budget"], r["devices"], r["method"]): r for r in rows}
+    ratios = [dict(study=s, budget=b, devices=d, against=m,
+                   first=by[s, b, d, "tuned"]["first_s"] / by[s, b, d, m]["first_s"],
+                   warm=by[s, b, d, "tuned"]["warm_s"] / by[s, b, d, m]["warm_s"])
+              for s in studies for b in budgets for d in devices for m in methods
+              if m != "tuned" and "tuned" in methods]
+    lo, hi = min(devices), max(devices)
+    scaling = [dict(study=s, budget=b, method=m, devices=(lo, hi),
+                    first=by[s, b, lo, m]["first_s"] / by[s, b, hi, m]["first_s"],
+                    warm=by[s, b, lo, m]["warm_s"] / by[s, b, hi, m]["warm_s"])
+               for s in studies for b in budgets for m in methods] if hi > lo else []
+    lines = ["| study | budget | devices | method | first call [s] | warm [s] | held-out objective |",
+             "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['study']} | {r['budget']} | {r['devices']} | {r['method']} | "
+              f"{r['first_s']:.1f} | {r['warm_s']:.1f} | {r['objective']:.4g} |" for r in rows]
+    if ratios:
+        lines += ["", "| study | budget | devices | fsmc.tune / baseline: first call | warm |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {r['study']} | {r['budget']} | {r['devices']} | {r['first']:.2f}x "
+                  f"{r['against']} | {r['warm']:.2f}x |" for r in ratios]
+    if scaling:
+        lines += ["", f"| study | budget | method | speed-up, {lo} -> {hi} devices: first call | warm |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {r['study']} | {r['budget']} | {r['method']} | {r['first']:.2f}x | "
+                  f"{r['warm']:.2f}x |" for r in scaling]
+    return dict(rows=rows, ratios=ratios, scaling=scaling, table="\n".join(lines),
+                jax=jax.__version__)
+
+
 def summarise(runs: list[dict]) -> list[dict]:
     rows = {}
     for r in runs:
@@ -250,10 +318,32 @@ def run_from_args(args) -> int:
     studies = names(args.studies) if args.studies else list(STUDIES)
     if args.highdim:
         studies += list(HIGHDIM)
-    methods = names(args.methods)
+    methods = names(args.methods) if args.methods else (["tuned", "cmaes"] if args.wall
+                                                         else list(METHODS))
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods:
         args.parser.error(f"--methods: {bad or methods} not among {METHODS}")
+    if args.wall:
+        try:
+            studies = names(args.studies) if args.studies else ["paper"]
+            try:
+                devices = [int(v) for v in names(args.devices)]
+            except ValueError:
+                devices = []
+            if not devices or min(devices) < 1:
+                raise ValueError(f"--devices must be positive integers separated by commas, "
+                                 f"got {args.devices!r}")
+            result = wall_times(studies, budgets, methods, devices)
+        except ValueError as err:
+            args.parser.error(str(err))
+        if args.out is not None:
+            from fsmc._files import OutputDir
+
+            with OutputDir(args.out, ("tuner_wall.json", "tuner_wall.md")) as od:
+                od.write_json("tuner_wall.json", {k: v for k, v in result.items() if k != "table"})
+                od.write_text("tuner_wall.md", result["table"] + "\n")
+        print(json.dumps(result["rows"], indent=2) if args.json else result["table"])
+        return 0
     try:
         for s in studies:
             study_path(s)

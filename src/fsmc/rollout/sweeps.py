@@ -15,7 +15,6 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from fsmc.model.controller import Controller
 from fsmc.model.environment import Environment
@@ -23,6 +22,7 @@ from fsmc.model.gains import DEFAULTS, FIELDS, Gains, paper_gains
 from fsmc.model.plant import Plant
 from fsmc.model.scenario import Scenario
 from fsmc.rollout.evaluation import check_metrics, rollout_metrics
+from fsmc.rollout.sharding import batch_mesh, fetch, padded_rows, put_rows, rows_over_devices
 from fsmc.rollout.validate import check_inputs, check_keys
 
 
@@ -63,20 +63,6 @@ def batch_gains(base: Gains | None = None, **axes) -> Gains:
     return Gains(**fields)
 
 
-def _fetch(x: jax.Array) -> np.ndarray:
-    """All of ``x`` as a NumPy array on this host, also when it spans several processes
-    (under `jax.distributed` each process holds only its devices' shards)."""
-    if x.is_fully_addressable:
-        return np.asarray(x)
-    from jax.experimental import multihost_utils
-
-    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
-
-
-def _mesh() -> Mesh:
-    return Mesh(np.asarray(jax.devices()), ("batch",))
-
-
 @functools.partial(jax.jit, static_argnames=("controller", "metrics", "mesh"))
 def sweep_chunk(gains, plant, scenario, keys, environment, controller, metrics, mesh=None):
     """Metrics (B, K) of a chunk of B gain sets (leading axis) under K keys. With a ``mesh``
@@ -88,12 +74,7 @@ def sweep_chunk(gains, plant, scenario, keys, environment, controller, metrics, 
                               segment=s.n_steps, metrics=metrics)
         return {m: out[m] for m in metrics}
 
-    if mesh is None or mesh.size == 1:
-        return run(gains, plant, scenario, keys)
-    batch, rep = PartitionSpec(mesh.axis_names[0]), PartitionSpec()
-    sharded = jax.shard_map(run, mesh=mesh, in_specs=(batch, rep, rep, rep), out_specs=batch,
-                            check_vma=False)
-    return sharded(gains, plant, scenario, keys)
+    return rows_over_devices(run, mesh, batched=1)(gains, plant, scenario, keys)
 
 
 def sweep(plant: Plant, gains_batch: Gains, scenario: Scenario, *,
@@ -118,15 +99,13 @@ def sweep(plant: Plant, gains_batch: Gains, scenario: Scenario, *,
     check_inputs(plant, gains_batch, scenario, controller, environment, gains_batch_ndim=1)
     n_keys = check_keys(keys)
     b = gains_batch.C.shape[0]
-    n_dev = jax.device_count()
     if chunk_size is None:
         chunk_size = max(1, 4096 // n_keys)
     if not isinstance(chunk_size, int) or isinstance(chunk_size, bool) or chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
     chunk_size = min(chunk_size, b)
-    chunk_size = -(-chunk_size // n_dev) * n_dev  # a multiple of the device count
-    mesh = _mesh()
-    sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    mesh = batch_mesh()
+    chunk_size = padded_rows(chunk_size, mesh)  # a multiple of the device count
 
     from tqdm.auto import tqdm
 
@@ -134,10 +113,9 @@ def sweep(plant: Plant, gains_batch: Gains, scenario: Scenario, *,
     starts = range(0, b, chunk_size)
     for start in tqdm(starts, desc="sweep", unit="chunk", disable=not progress or len(starts) < 2):
         idx = np.minimum(np.arange(start, start + chunk_size), b - 1)  # pad with the last set
-        part = jax.tree_util.tree_map(lambda a: jax.device_put(jnp.asarray(a)[idx], sharding),
-                                      gains_batch)
+        part = put_rows(jax.tree_util.tree_map(lambda a: jnp.asarray(a)[idx], gains_batch), mesh)
         out = sweep_chunk(part, plant, scenario, keys, environment, controller, metrics, mesh=mesh)
         valid = min(chunk_size, b - start)
         for m in metrics:
-            results[m].append(_fetch(out[m])[:valid])
+            results[m].append(fetch(out[m])[:valid])
     return {m: np.concatenate(v, axis=0) for m, v in results.items()}

@@ -34,6 +34,7 @@ from fsmc.model.environment import Environment
 from fsmc.model.plant import Plant
 from fsmc.model.scenario import Scenario
 from fsmc.rollout.evaluation import METRICS, rollout_metrics
+from fsmc.rollout.sharding import batch_mesh, fetch, padded_rows, put_rows, rows_over_devices
 from fsmc.tuning.objectives import Objective, risk_reduce
 from fsmc.tuning.space import Space
 
@@ -125,6 +126,7 @@ class Problem:
         self.recorder = recorder or Recorder()
         self.constraints = tuple(constraints)  # fsmc.tuning.constraints.parse
         self.dtype = jnp.asarray(space.gains0.C).dtype
+        self.mesh = batch_mesh()  # the rollouts' rows split over every device (and process)
 
     @property
     def d(self) -> int:
@@ -147,13 +149,13 @@ class Problem:
         return (self.plant, self.space.gains0, self.scenario, self.environment)
 
     def _shared(self, kind):
-        key = (kind,) + self._static()
+        key = (kind, self.mesh) + self._static()
         try:
             fn = _JITTED.get(key)
         except TypeError:  # an unhashable part (a custom objective): no sharing
             fn, key = None, None
         if fn is None:
-            fn = _build(kind, *self._static())
+            fn = _build(kind, *self._static(), mesh=self.mesh)
             if key is not None:
                 _JITTED[key] = fn
         dyn = self._dyn()
@@ -180,7 +182,8 @@ class Problem:
         data = data if cols is None else data[cols]
         metrics = with_metrics or self.objective.from_metrics is not None
         fn = self._shared("rows_metrics" if metrics else "rows")
-        return in_chunks(lambda u, d: fn(u, d, plant), (U, data), ROW_BUCKET)
+        return in_chunks(lambda u, d: fn(*put_rows((u, d), self.mesh), plant), (U, data),
+                         padded_rows(ROW_BUCKET, self.mesh))
 
     def objective_matrix(self, U, keys) -> np.ndarray:
         """(B, E, ...) objective of each row of U under each member of keys; not counted."""
@@ -274,7 +277,9 @@ class Problem:
         U = np.asarray(U, dtype=self.dtype)
         B, E = len(U), len(keys)
         def run():
-            f, g = self._grad_jit(U, keys)
+            take = np.minimum(np.arange(padded_rows(B, self.mesh)), B - 1)  # whole shares
+            f, g = self._grad_jit(put_rows(U[take], self.mesh), keys)
+            f, g = fetch(f)[:B], fetch(g)[:B]
             if not self.objective.criteria:
                 return f, g
             t, tg = self.term_and_grad(U)
@@ -315,8 +320,7 @@ def in_chunks(fn: Callable, arrays: tuple, size: int):
     total = size * max(1, -(-M // size))
     take = np.minimum(np.arange(total), M - 1)
     parts = [fn(*(a[t] for a in arrays)) for t in np.split(take, total // size)]
-    return jax.tree_util.tree_map(lambda *x: np.concatenate([np.asarray(v) for v in x])[:M],
-                                  *parts)
+    return jax.tree_util.tree_map(lambda *x: np.concatenate([fetch(v) for v in x])[:M], *parts)
 
 
 _JITTED: dict = {}
@@ -332,9 +336,10 @@ def _loss_weights_fn(risk):
     return _JITTED[key]
 
 
-def _build(kind, params, controller, objective, risk, spread, constraints=()):
+def _build(kind, params, controller, objective, risk, spread, constraints=(), mesh=None):
     """The jitted function ``kind`` for these static parts; its last argument is
-    (plant, gains0, scenario, environment)."""
+    (plant, gains0, scenario, environment). The rollouts (``rows``, ``grad``) split their rows
+    over ``mesh`` (`fsmc.rollout.sharding`); the analyses run on one device."""
     space_of = lambda g0: Space(g0, params)
 
     def members(keys, plant):
@@ -368,13 +373,13 @@ def _build(kind, params, controller, objective, risk, spread, constraints=()):
                 return objective.from_metrics(out), out
             return objective(plants, gs, sc, kd, env, controller), out
 
-        return jax.jit(rows)
+        return jax.jit(rows_over_devices(rows, mesh, batched=2))
     if kind == "grad":
         def one(u, keys, dyn):
             f = lambda v: matrix(v[None], keys, dyn)[0]
             return f(u), jax.jacfwd(f)(u)  # (E,), (E, d): forward mode, d tangents
 
-        return jax.jit(jax.vmap(one, in_axes=(0, None, None)))
+        return jax.jit(rows_over_devices(jax.vmap(one, in_axes=(0, None, None)), mesh, batched=1))
     if kind in ("term", "term_grad"):
         from fsmc.tuning import constraints as cons
 
