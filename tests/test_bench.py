@@ -94,6 +94,8 @@ TINY = dict(
     batch_sizes=(2, 4), batch_steps=30, batch_numpy_steps=10,
     workers=False,  # the fresh processes are tested below, once each
     axes_batch=2, axes_steps=10, real_axis_rows="combined",
+    axes=(1, 3),  # n = 2, 6, 12 take the same path (and n = 12 compiles for 13 s); n = 12's
+                  # dense-dot map is checked against the NumPy reference in test_reference_n_axes
 )
 
 
@@ -110,7 +112,7 @@ def test_quick_path_tiny(tmp_path):
     for row in r["memory"]["horizons"]:
         assert row["reverse"]["peak_bytes"] > 0
     assert [row["batch"] for row in r["batch_sizes"]["rows"]] == [2, 4]
-    assert set(r["axes"]["rows"]) == {"1", "2", "3", "6", "12"}
+    assert set(r["axes"]["rows"]) == {"1", "3"}
     assert (tmp_path / "throughput.png").stat().st_size > 1000
     assert json.loads((tmp_path / "bench.json").read_text())["dtype"] == "float64"
     table = bench.format_table(r)

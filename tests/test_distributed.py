@@ -17,6 +17,7 @@ import sys
 
 import jax
 import numpy as np
+import pytest
 
 import fsmc
 from helpers import host_devices_flags
@@ -40,9 +41,19 @@ gains = fsmc.batch_gains(C=np.linspace(10.0, 60.0, 6), D=np.linspace(30.0, 90.0,
 keys = jax.random.split(jax.random.key(3), 2)
 out = fsmc.sweep(plant, gains, scenario, keys=keys, metrics=("rms_error", "rms_force"),
                  progress=False)
-print(json.dumps({"process_count": jax.process_count(), "devices": jax.device_count(),
-                  "local": jax.local_device_count(),
-                  **{m: np.asarray(v, float).tolist() for m, v in out.items()}}))
+sweep = {"process_count": jax.process_count(), "devices": jax.device_count(),
+         "local": jax.local_device_count(),
+         **{m: np.asarray(v, float).tolist() for m, v in out.items()}}
+res = fsmc.tune(fsmc.paper_plant(), fsmc.paper_gains(), fsmc.paper_scenario(horizon=0.02),
+                controller=fsmc.Controller(estimator="dob_function"), params=("C", "D", "g"),
+                simulations=300, ensemble=4, holdout=6, key=jax.random.key(2), progress=False)
+from fsmc.tuning.problem import _JITTED
+meshes = sorted({k[1].size for k in _JITTED if len(k) > 1 and hasattr(k[1], "devices")})
+tune = {"devices": jax.device_count(), "meshes": meshes,
+        "history": np.asarray(res.history).tolist(), "gains": res.gains_dict(),
+        "after": res.holdout_after["objective_members"],
+        "stages": [s["stage"] for s in res.stages], "simulations": res.simulations}
+print(json.dumps({"sweep": sweep, "tune": tune}))
 """
 
 
@@ -52,11 +63,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _two_processes(tmp_path, code: str) -> list[dict]:
-    """Run ``code`` in two processes of one `jax.distributed` cluster (two host devices each);
+@pytest.fixture(scope="module")
+def two_processes(tmp_path_factory) -> list[dict]:
+    """`WORKER` run by two processes of one `jax.distributed` cluster (two host devices each):
     the JSON object on each one's last stdout line."""
-    script = tmp_path / "worker.py"
-    script.write_text(code)
+    script = tmp_path_factory.mktemp("distributed") / "worker.py"
+    script.write_text(WORKER)
     env = dict(os.environ, JAX_PLATFORMS="cpu",
                XLA_FLAGS=host_devices_flags(2))
     port = str(_free_port())
@@ -66,7 +78,7 @@ def _two_processes(tmp_path, code: str) -> list[dict]:
     results = []
     for p in procs:
         try:
-            stdout, stderr = p.communicate(timeout=120)
+            stdout, stderr = p.communicate(timeout=240)
         except subprocess.TimeoutExpired:
             for q in procs:
                 q.kill()
@@ -76,8 +88,8 @@ def _two_processes(tmp_path, code: str) -> list[dict]:
     return results
 
 
-def test_two_process_sweep_equals_single_process(tmp_path):
-    results = _two_processes(tmp_path, WORKER)
+def test_two_process_sweep_equals_single_process(two_processes):
+    results = [r["sweep"] for r in two_processes]
     plant = fsmc.paper_plant()
     scenario = fsmc.paper_scenario(horizon=0.02)
     gains = fsmc.batch_gains(C=np.linspace(10.0, 60.0, 6), D=np.linspace(30.0, 90.0, 6))
@@ -95,23 +107,10 @@ def test_two_process_sweep_equals_single_process(tmp_path):
     assert np.ptp(np.asarray(results[0]["rms_error"])[:, 0]) > 0
 
 
-TUNE = JOIN + r"""
-res = fsmc.tune(fsmc.paper_plant(), fsmc.paper_gains(), fsmc.paper_scenario(horizon=0.02),
-                controller=fsmc.Controller(estimator="dob_function"), params=("C", "D", "g"),
-                simulations=300, ensemble=4, holdout=6, key=jax.random.key(2), progress=False)
-from fsmc.tuning.problem import _JITTED
-meshes = sorted({k[1].size for k in _JITTED if len(k) > 1 and hasattr(k[1], "devices")})
-print(json.dumps({"devices": jax.device_count(), "meshes": meshes,
-                  "history": np.asarray(res.history).tolist(),
-                  "gains": res.gains_dict(), "after": res.holdout_after["objective_members"],
-                  "stages": [s["stage"] for s in res.stages], "simulations": res.simulations}))
-"""
-
-
-def test_two_process_tune_equals_single_process(tmp_path):
+def test_two_process_tune_equals_single_process(two_processes):
     """The tuner's forward rows and its pathwise-gradient rows (the probes) split over four
     devices in two processes: the same run, to round-off, as on this process's one device."""
-    results = _two_processes(tmp_path, TUNE)
+    results = [r["tune"] for r in two_processes]
     want = fsmc.tune(fsmc.paper_plant(), fsmc.paper_gains(), fsmc.paper_scenario(horizon=0.02),
                      controller=fsmc.Controller(estimator="dob_function"), params=("C", "D", "g"),
                      simulations=300, ensemble=4, holdout=6, key=jax.random.key(2),

@@ -40,6 +40,8 @@ def test_tiny_benchmark_writes_table_json_and_figure(tmp_path):
     (["--studies", "nope"], "unknown benchmark study 'nope'"), (["--methods", "sgd"], "--methods"),
     (["--holdout", "0"], "--holdout"), (["--wall", "--devices", "0"], "--devices"),
     (["--wall", "--devices", "two"], "got 'two'"), (["--wall", "--methods", "sgd"], "--methods"),
+    (["--equal-time", "--budgets", "100,200"], "one budget"),
+    (["--equal-time", "--methods", "cmaes"], "must include 'tuned'"),
 ])
 def test_bad_options_are_refused(argv, match, capsys):
     with pytest.raises(SystemExit) as exc:
@@ -80,3 +82,39 @@ def test_wall_time_rows_ratios_and_scaling(tmp_path, monkeypatch):
         assert q["warm"] == pytest.approx(by[m, 1]["warm_s"] / by[m, 2]["warm_s"])
     assert len(r["ratios"]) == 2 and len(r["scaling"]) == 2
     assert "fsmc.tune / baseline" in r["table"] and "1 -> 2 devices" in r["table"]
+
+
+def test_equal_time_gives_each_baseline_the_tuners_wall_time(tmp_path):
+    study = tmp_path / "tiny.toml"
+    study.write_text(TINY)
+    r = tuner_bench.equal_time([str(study)], 60, 1, ["tuned", "random"], holdout=3,
+                               progress=False)
+    by = {x["method"]: x for x in r["runs"]}
+    assert by["tuned"]["simulations"] <= 60
+    # random search, with no simulation budget, keeps drawing batches until fsmc.tune's wall
+    # time is spent (then it stops: this call returned): more than the tuner's budget
+    assert by["random"]["simulations"] > 60
+    (pr,) = r["paired"]
+    assert pr["against"] == "random" and len(pr["per_seed_percent"]) == 1
+    assert "equal wall time" in r["table"]
+
+
+@pytest.mark.parametrize("bad", [0, -1.0, float("nan"), "10", True])
+def test_a_bad_wall_time_budget_is_refused(bad):
+    import fsmc
+    from fsmc.tuning.search import deadline
+
+    with pytest.raises(ValueError, match="wall_time_s"):
+        deadline(bad)
+    with pytest.raises(ValueError, match="wall_time_s"):
+        fsmc.baseline("random", fsmc.paper_plant(), fsmc.paper_gains(),
+                      fsmc.paper_scenario(horizon=0.01), simulations=10, wall_time_s=bad)
+
+
+def test_a_spent_wall_time_starts_no_generation(tmp_path):
+    import fsmc
+
+    res = fsmc.baseline("cmaes", fsmc.paper_plant(), fsmc.paper_gains(),
+                        fsmc.paper_scenario(horizon=0.01), simulations=1000, ensemble=2,
+                        holdout=2, wall_time_s=1e-9)
+    assert res.simulations == 0

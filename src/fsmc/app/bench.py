@@ -322,7 +322,8 @@ def run_benchmarks(sizes: dict = FULL, out: str | None = None) -> dict:
     from fsmc.app.bench_axes import bench_axes
 
     if "axes_batch" in sizes:
-        result["axes"] = bench_axes(sizes["axes_batch"], sizes["axes_steps"], sizes["repeats"])
+        result["axes"] = bench_axes(sizes["axes_batch"], sizes["axes_steps"], sizes["repeats"],
+                                    **({"axes": sizes["axes"]} if "axes" in sizes else {}))
     result["wall_seconds"] = time.perf_counter() - t0
     if out is not None:
         os.makedirs(out, exist_ok=True)
@@ -418,7 +419,8 @@ def add_parser(subparsers) -> None:
     t = p.add_argument_group("the tuner benchmark (fsmc.app.tuner_bench)")
     t.add_argument("--tuners", action="store_true",
                    help="benchmark fsmc.tune against CMA-ES, TPE and random search instead")
-    t.add_argument("--budgets", default="2000,8000", metavar="LIST", help="simulations per run")
+    t.add_argument("--budgets", default=None, metavar="LIST",
+                   help="simulations per run (default: 2000,8000; with --equal-time 2000)")
     t.add_argument("--seeds", type=int, default=4, metavar="N", help="seeds per study and budget")
     t.add_argument("--studies", default=None, metavar="LIST",
                    help=f"studies (default: {','.join(__import__('fsmc.app.tuner_bench', fromlist=['x']).STUDIES)})")
@@ -428,6 +430,9 @@ def add_parser(subparsers) -> None:
     t.add_argument("--wall", action="store_true",
                    help="instead: wall time of each method in a fresh process, first call and "
                    "warm, per budget and device count (default study; --methods tuned,cmaes)")
+    t.add_argument("--equal-time", action="store_true",
+                   help="instead: each baseline gets the wall time fsmc.tune took on the same "
+                   "seed (one --budgets value, fsmc.tune's; --methods tuned,cmaes,tpe)")
     t.add_argument("--devices", default="1,2", metavar="LIST",
                    help="with --wall: host device counts to run on (default: %(default)s)")
     t.add_argument("--holdout", type=int, default=__import__('fsmc.app.tuner_bench', fromlist=['x']).HOLDOUT,

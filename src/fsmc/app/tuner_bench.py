@@ -36,7 +36,8 @@ STUDIES = ("paper", "q20_mm30_robot", "ideal_mm10", "q10_previous_mm30")
 HIGHDIM = ("contact24",)
 METHODS = ("tuned", "cmaes", "tpe", "random")
 HOLDOUT = 128
-CURVE_POINTS = 16  # incumbents scored along each run (the convergence figure, the reach table)
+CURVE_POINTS = 16
+UNLIMITED = 2**62  # the simulation budget of a run that a wall time stops  # incumbents scored along each run (the convergence figure, the reach table)
 
 
 def study_path(name: str):
@@ -142,6 +143,69 @@ def wall_times(studies=("paper",), budgets=(2000, 8000), methods=("tuned", "cmae
         lines += [f"| {r['study']} | {r['budget']} | {r['method']} | {r['first']:.2f}x | "
                   f"{r['warm']:.2f}x |" for r in scaling]
     return dict(rows=rows, ratios=ratios, scaling=scaling, table="\n".join(lines),
+                jax=jax.__version__)
+
+
+def equal_time(studies, budget: int, seeds: int, methods=("tuned", "cmaes", "tpe"),
+               holdout: int = HOLDOUT, progress: bool = True) -> dict:
+    """``fsmc bench --tuners --equal-time``: per study and seed, `fsmc.tune` runs ``budget``
+    simulations and each baseline then gets the wall time that run took (`baseline`'s
+    ``wall_time_s``, with no simulation budget), all on the same held-out
+    keys. Every method first runs once on the study at a small budget, so that every timed
+    run finds its programs compiled. Reported: the `summarise` rows and the `paired`
+    comparison of `fsmc.tune` against the best baseline."""
+    from tqdm.auto import tqdm
+
+    from fsmc.studies import study as fstudy
+    from fsmc.tuning.baselines import baseline, check_methods
+    from fsmc.tuning.search import tune
+
+    if "tuned" not in methods:
+        raise ValueError(f"--equal-time compares against fsmc.tune: --methods must include "
+                         f"'tuned', got {list(methods)}")
+    others = check_methods([m for m in methods if m != "tuned"])
+    loaded = {s: fstudy.load(study_path(s)) for s in studies}
+    runs = []
+    bar = tqdm(total=len(studies) * (seeds + 1) * len(methods), desc="tuner bench, equal time",
+               unit="run", disable=not progress)
+    for s, st in loaded.items():
+        est = st.values["tune"]["estimator"]
+        for m in methods:  # compile every program these runs use
+            kw = dict(st.common_kwargs(), key=jax.random.key(10_000), holdout=holdout)
+            if m == "tuned":
+                tune(**kw, simulations=budget, estimator=est, progress=False)
+            else:
+                baseline(m, **kw, simulations=max(1, budget // 4), seed=0)
+            bar.update(1)
+        for seed in range(seeds):
+            kw = dict(st.common_kwargs(), key=jax.random.key(seed), holdout=holdout)
+            t0 = time.perf_counter()
+            res = tune(**kw, simulations=budget, estimator=est, progress=False)
+            wall = time.perf_counter() - t0
+            got = {"tuned": (res, wall)}
+            bar.update(1)
+            for m in others:
+                t0 = time.perf_counter()
+                r = baseline(m, **kw, simulations=UNLIMITED, seed=seed, wall_time_s=wall)
+                got[m] = (r, time.perf_counter() - t0)
+                bar.update(1)
+            for m, (r, w) in got.items():
+                runs.append(dict(study=s, method=m, budget=budget, seed=seed,
+                                 simulations=r.simulations, wall_time_s=w,
+                                 rms_error=r.holdout_after["rms_error"],
+                                 objective=r.holdout_after["objective"],
+                                 objective_members=list(r.holdout_after["objective_members"])))
+    bar.close()
+    rows, pairs = summarise(runs), paired(runs)
+    table = format_table(rows)
+    if pairs:
+        table += ("\n\n| study | tuned against the best baseline at equal wall time: held-out "
+                  "log objective difference, mean over seeds (+-2 se) | per seed |\n|---|---|---|\n")
+        table += "\n".join(f"| {r['study']} | {r['mean_percent']:+.2f} % vs {r['against']} "
+                            f"(+-{r['two_se_percent']:.2f} %) | "
+                            + ", ".join(f"{v:+.2f}" for v in r["per_seed_percent"]) + " |"
+                            for r in pairs)
+    return dict(rows=rows, runs=runs, paired=pairs, holdout=holdout, table=table,
                 jax=jax.__version__)
 
 
@@ -306,7 +370,9 @@ def run_from_args(args) -> int:
         return [v.strip() for v in text.split(",") if v.strip()]
 
     try:
-        budgets = [int(v) for v in names(args.budgets)]
+        text = args.budgets if args.budgets is not None else ("2000" if args.equal_time
+                                                               else "2000,8000")
+        budgets = [int(v) for v in names(text)]
         if not budgets or min(budgets) < 1:
             raise ValueError
     except ValueError:
@@ -323,6 +389,25 @@ def run_from_args(args) -> int:
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods:
         args.parser.error(f"--methods: {bad or methods} not among {METHODS}")
+    if args.equal_time:
+        try:
+            if len(budgets) != 1:
+                raise ValueError(f"--equal-time takes one budget (fsmc.tune's), got {budgets}")
+            methods = names(args.methods) if args.methods else ["tuned", "cmaes", "tpe"]
+            for s in studies:
+                study_path(s)
+            result = equal_time(studies, budgets[0], args.seeds, methods, args.holdout)
+        except ValueError as err:
+            args.parser.error(str(err))
+        if args.out is not None:
+            from fsmc._files import OutputDir
+
+            with OutputDir(args.out, ("tuners_equal_time.json", "tuners_equal_time.md")) as od:
+                od.write_json("tuners_equal_time.json",
+                              {k: v for k, v in result.items() if k != "table"})
+                od.write_text("tuners_equal_time.md", result["table"] + "\n")
+        print(json.dumps(result["rows"], indent=2) if args.json else result["table"])
+        return 0
     if args.wall:
         try:
             studies = names(args.studies) if args.studies else ["paper"]

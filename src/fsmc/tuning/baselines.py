@@ -58,28 +58,32 @@ def baseline(method: str, plant, gains0, scenario, *, simulations: int = search.
              ensemble: int = search.DEFAULTS["ensemble"],
              plant_spread: float = search.DEFAULTS["plant_spread"], key=None,
              holdout=search.DEFAULTS["holdout"], holdout_plant=None, environment=None,
-             progress: bool = False, seed: int = 0, constraints=None) -> TuneResult:
-    """Run baseline ``method`` (module docstring) within ``simulations``; a `TuneResult`."""
+             progress: bool = False, seed: int = 0, constraints=None,
+             wall_time_s: float | None = None) -> TuneResult:
+    """Run baseline ``method`` (module docstring) within ``simulations``; a `TuneResult`.
+    ``wall_time_s``: also start no generation or trial once that many seconds have passed
+    since the call (the held-out scoring follows), for comparisons at equal wall time."""
     (method,) = check_methods([method])
+    over = search.deadline(wall_time_s)
     if BASELINES[method].run is None:  # random search has its own driver
         return search.random_search(plant, gains0, scenario, controller=controller, params=params,
                                     objective=objective, weights=weights, risk=risk,
                                     ensemble=ensemble, plant_spread=plant_spread,
                                     simulations=simulations, key=key, holdout=holdout,
                                     holdout_plant=holdout_plant, environment=environment,
-                                    constraints=constraints)
+                                    constraints=constraints, wall_time_s=wall_time_s)
     search.check_count("simulations", simulations, 1)
     P, key, hold = search.setup(plant, gains0, scenario, controller, environment, params,
                                 objective, weights, risk, ensemble, plant_spread, key, holdout,
                                 holdout_plant, constraints=constraints)
     keys, trace = search.KeyStream(key), search.Trace(P, None)
-    u = BASELINES[method].run(P, keys, simulations, trace, seed)
+    u = BASELINES[method].run(P, keys, simulations, trace, seed, over)
     warn = search.finish_warnings(trace, f"the {method} baseline")
     return search.make_result(P, u, np.full(P.d, 0.5), (method,), trace, hold, holdout_plant,
                           [dict(stage=method, simulations=P.simulations)], warn)
 
 
-def _cmaes(P, keys, budget, trace, seed):
+def _cmaes(P, keys, budget, trace, seed, over=lambda: False):
     from cmaes import CMA
 
     E, d = P.ensemble, P.d
@@ -87,7 +91,7 @@ def _cmaes(P, keys, budget, trace, seed):
     bounds = np.tile([0.0, 1.0], (d, 1))
     opt = CMA(mean=np.full(d, 0.5), sigma=SIGMA0, bounds=bounds, population_size=POPSIZE, seed=seed)
     runs, medians = [], []
-    while P.simulations + POPSIZE * E <= budget:
+    while P.simulations + POPSIZE * E <= budget and not over():
         xs = np.stack([opt.ask() for _ in range(POPSIZE)])
         L = P.loss(xs, keys.next(E))
         opt.tell([(x, float(v) if np.isfinite(v) else 1e30) for x, v in zip(xs, L)])
@@ -103,14 +107,14 @@ def _cmaes(P, keys, budget, trace, seed):
     return min(runs, key=lambda r: r[1])[0] if runs else np.full(d, 0.5)
 
 
-def _tpe(P, keys, budget, trace, seed):
+def _tpe(P, keys, budget, trace, seed, over=lambda: False):
     optuna = _require("optuna")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     E, d = P.ensemble, P.d
     sampler = optuna.samplers.TPESampler(seed=seed, multivariate=True)
     study = optuna.create_study(sampler=sampler)
     best_u, best_l = np.full(d, 0.5), np.inf
-    while P.simulations + E <= budget:
+    while P.simulations + E <= budget and not over():
         trial = study.ask()
         u = np.array([trial.suggest_float(f"u{i}", 0.0, 1.0) for i in range(d)])
         L = float(P.loss(u[None], keys.next(E))[0])
@@ -122,7 +126,8 @@ def _tpe(P, keys, budget, trace, seed):
 
 
 class Baseline(NamedTuple):
-    """A baseline: its search ``run(P, keys, budget, trace, seed) -> u`` (None: random search,
+    """A baseline: its search ``run(P, keys, budget, trace, seed, over) -> u`` (``over()``: the
+    wall-time budget is spent; None: random search,
     `fsmc.tuning.search.random_search`) and the package it needs (None: none)."""
 
     run: Callable | None

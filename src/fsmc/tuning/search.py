@@ -271,6 +271,21 @@ def tune(plant: Plant, gains0: Gains, scenario: Scenario, *,
     return make_result(P, x_best, x0, (chosen,), trace, hold, holdout_plant, stages, warn)
 
 
+def deadline(wall_time_s: float | None) -> Callable[[], bool]:
+    """A clock for a wall-time budget: ``over()`` is True once ``wall_time_s`` seconds have
+    passed since this call (never, for None). A search checks it before it starts a batch, so
+    a batch started in time runs to its end."""
+    if wall_time_s is None:
+        return lambda: False
+    if not isinstance(wall_time_s, (int, float)) or isinstance(wall_time_s, bool) or \
+            not np.isfinite(wall_time_s) or wall_time_s <= 0:
+        raise ValueError(f"wall_time_s must be a positive number of seconds, got {wall_time_s!r}")
+    import time
+
+    end = time.perf_counter() + float(wall_time_s)
+    return lambda: time.perf_counter() >= end
+
+
 def random_search(plant: Plant, gains0: Gains, scenario: Scenario, *,
                   controller: Controller = Controller(),
                   params: Sequence[str] | dict = DEFAULTS["params"],
@@ -280,26 +295,32 @@ def random_search(plant: Plant, gains0: Gains, scenario: Scenario, *,
                   simulations: int = DEFAULTS["simulations"], key: jax.Array | None = None,
                   holdout=DEFAULTS["holdout"], holdout_plant: Plant | None = None,
                   environment: Environment | None = None, progress: bool = False,
-                  constraints: dict | None = None) -> TuneResult:
+                  constraints: dict | None = None, wall_time_s: float | None = None) -> TuneResult:
     """The baseline: ``simulations // ensemble`` points drawn uniformly in the search box
     (the space `tune` searches), each scored on one training ensemble (the same keys for all:
     common random numbers); the best is evaluated on the same held-out keys as `tune` with
-    ``key``."""
+    ``key``. ``wall_time_s``: also stop drawing batches once that many seconds have passed
+    since the call (`deadline`)."""
     check_count("simulations", simulations, 1)
+    over = deadline(wall_time_s)
     P, key, hold = setup(plant, gains0, scenario, controller, environment, params, objective,
                          weights, risk, ensemble, plant_spread, key, holdout, holdout_plant,
                          constraints=constraints)
     n = max(1, simulations // ensemble)
     seed = int(np.asarray(jax.random.key_data(jax.random.fold_in(key, 7))).ravel()[-1])
-    pts = np.random.default_rng(seed).uniform(size=(n, P.d))
+    rng = np.random.default_rng(seed)  # drawn batch by batch: the same points as all at once
     keys = member_keys(training_stream(key), -1, ensemble)
     trace = Trace(P, None)
     best_u, best_l = np.full(P.d, 0.5), np.inf
     for i in range(0, n, 64):
-        L = P.loss(pts[i:i + 64], keys)
+        if over():
+            n = i
+            break
+        pts = rng.uniform(size=(min(64, n - i), P.d))
+        L = P.loss(pts, keys)
         j = int(np.argmin(L))
         if L[j] < best_l:
-            best_u, best_l = pts[i + j], float(L[j])
+            best_u, best_l = pts[j], float(L[j])
         trace.add(L, best_u)
     warn = finish_warnings(trace, "the random search")
     return make_result(P, best_u, np.full(P.d, 0.5), ("random",), trace, hold, holdout_plant,
