@@ -24,14 +24,6 @@ os.environ.setdefault("NPROC", "1")
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"),
                                                      "--xla_backend_optimization_level=1"]))
-# And one LLVM module per program instead of several compiled side by side: with one intra-op
-# thread (NPROC=1 above) the split buys no parallelism. Bit-identical results on the same 152
-# outputs (every catalogue machine, four estimators, a sweep, a gradient, a linearisation);
-# compiling 6-12 % faster (tests/test_bilateral.py 55.2 s -> 48.3 s; test_interaction and
-# test_analysis_margins 55.6 s -> 52.2 s; one process each).
-if "xla_cpu_parallel_codegen_split_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = " ".join([os.environ["XLA_FLAGS"],
-                                        "--xla_cpu_parallel_codegen_split_count=1"])
 
 # One persistent compilation cache for every process of a run (the xdist workers, notebook
 # kernels, CLI and README subprocesses inherit the variables), in a fresh folder that the
