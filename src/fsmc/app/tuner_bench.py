@@ -199,12 +199,8 @@ def equal_time(studies, budget: int, seeds: int, methods=("tuned", "cmaes", "tpe
     rows, pairs = summarise(runs), paired(runs)
     table = format_table(rows)
     if pairs:
-        table += ("\n\n| study | tuned against the best baseline at equal wall time: held-out "
-                  "log objective difference, mean over seeds (+-2 se) | per seed |\n|---|---|---|\n")
-        table += "\n".join(f"| {r['study']} | {r['mean_percent']:+.2f} % vs {r['against']} "
-                            f"(+-{r['two_se_percent']:.2f} %) | "
-                            + ", ".join(f"{v:+.2f}" for v in r["per_seed_percent"]) + " |"
-                            for r in pairs)
+        table += "\n\n" + format_paired(pairs, "tuned against the best baseline at equal wall time",
+                                        budget=False)
     return dict(rows=rows, runs=runs, paired=pairs, holdout=holdout, table=table,
                 jax=jax.__version__)
 
@@ -281,6 +277,19 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def format_paired(pairs: list[dict], title: str, budget: bool = True) -> str:
+    """The Markdown table of `paired` rows (with a budget column unless ``budget`` is False)."""
+    head = "| study | budget |" if budget else "| study |"
+    lines = [f"{head} {title}: held-out log objective difference, mean over seeds (+-2 se) | "
+             "per seed |", "|---|---|---|---|" if budget else "|---|---|---|"]
+    for r in pairs:
+        cells = f"| {r['study']} | {r['budget']} |" if budget else f"| {r['study']} |"
+        lines.append(f"{cells} {r['mean_percent']:+.2f} % vs {r['against']} "
+                     f"(+-{r['two_se_percent']:.2f} %) | "
+                     + ", ".join(f"{v:+.2f}" for v in r["per_seed_percent"]) + " |")
+    return "\n".join(lines)
+
+
 def plot_convergence(runs: list[dict]):
     from matplotlib.figure import Figure
 
@@ -335,12 +344,7 @@ def run(studies, budgets, seeds: int, methods, out=None, progress: bool = True,
     reached = reach(runs) if {"tuned", "cmaes"} <= set(methods) else []
     pairs = paired(runs)
     if pairs:
-        table += ("\n\n| study | budget | tuned against the best baseline: held-out log objective "
-                  "difference, mean over seeds (+-2 se) | per seed |\n|---|---|---|---|\n")
-        table += "\n".join(f"| {r['study']} | {r['budget']} | {r['mean_percent']:+.2f} % vs "
-                            f"{r['against']} (+-{r['two_se_percent']:.2f} %) | "
-                            + ", ".join(f"{v:+.2f}" for v in r["per_seed_percent"]) + " |"
-                            for r in pairs)
+        table += "\n\n" + format_paired(pairs, "tuned against the best baseline")
     if reached:
         table += "\n\n| study | budget | simulations for tuned to reach CMA-ES's final objective |\n|---|---|---|\n"
         table += "\n".join(f"| {r['study']} | {r['budget']} | "
