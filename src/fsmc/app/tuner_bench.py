@@ -36,8 +36,8 @@ STUDIES = ("paper", "q20_mm30_robot", "ideal_mm10", "q10_previous_mm30")
 HIGHDIM = ("contact24",)
 METHODS = ("tuned", "cmaes", "tpe", "random")
 HOLDOUT = 128
-CURVE_POINTS = 16
-UNLIMITED = 2**62  # the simulation budget of a run that a wall time stops  # incumbents scored along each run (the convergence figure, the reach table)
+CURVE_POINTS = 16  # incumbents scored along each run (the convergence figure, the reach table)
+UNLIMITED = 2**62  # the simulation budget of a run that a wall time stops
 
 
 def study_path(name: str):
@@ -56,9 +56,13 @@ def study_path(name: str):
     return p
 
 
-def run_one(st, method: str, budget: int, seed: int, holdout: int | None = None) -> dict:
+def run_method(st, method: str, budget: int, seed: int, holdout: int | None = None,
+               wall_time_s: float | None = None):
+    """One run of ``method`` (``"tuned"``: `fsmc.tune` with the study's estimator; else
+    `fsmc.baseline`, stopped by ``wall_time_s`` if given) on study ``st`` with ``key =
+    jax.random.key(seed)``: ``(TuneResult, wall time [s], the keyword arguments)``."""
     from fsmc.tuning.baselines import baseline
-    from fsmc.tuning.search import holdout_curve, tune
+    from fsmc.tuning.search import tune
 
     kw = dict(st.common_kwargs(), key=jax.random.key(seed))
     if holdout is not None:
@@ -67,8 +71,14 @@ def run_one(st, method: str, budget: int, seed: int, holdout: int | None = None)
     if method == "tuned":
         res = tune(**kw, simulations=budget, estimator=st.values["tune"]["estimator"], progress=False)
     else:
-        res = baseline(method, **kw, simulations=budget, seed=seed)
-    wall = time.perf_counter() - t0
+        res = baseline(method, **kw, simulations=budget, seed=seed, wall_time_s=wall_time_s)
+    return res, time.perf_counter() - t0, kw
+
+
+def run_one(st, method: str, budget: int, seed: int, holdout: int | None = None) -> dict:
+    from fsmc.tuning.search import holdout_curve
+
+    res, wall, kw = run_method(st, method, budget, seed, holdout)
     curve = holdout_curve(res, **kw, points=CURVE_POINTS)
     return dict(method=method, budget=budget, seed=seed, simulations=res.simulations,
                 wall_time_s=wall, rms_error=res.holdout_after["rms_error"],
@@ -82,20 +92,12 @@ def time_calls(study: str, method: str, budget: int, seed: int = 0, calls: int =
     """Wall time of ``calls`` identical runs of ``method`` in this process: the first includes
     compiling (what a fresh ``fsmc tune`` costs), the later ones reuse the compiled programs."""
     from fsmc.studies import study as fstudy
-    from fsmc.tuning.baselines import baseline
-    from fsmc.tuning.search import tune
 
     st = fstudy.load(study_path(study))
     walls = []
     for _ in range(calls):
-        kw = dict(st.common_kwargs(), key=jax.random.key(seed))
-        t0 = time.perf_counter()
-        if method == "tuned":
-            res = tune(**kw, simulations=budget, estimator=st.values["tune"]["estimator"],
-                       progress=False)
-        else:
-            res = baseline(method, **kw, simulations=budget, seed=seed)
-        walls.append(time.perf_counter() - t0)
+        res, wall, _ = run_method(st, method, budget, seed)
+        walls.append(wall)
     return dict(study=study, method=method, budget=budget, devices=jax.device_count(),
                 first_s=walls[0], warm_s=min(walls[1:]) if calls > 1 else None,
                 simulations=res.simulations, objective=res.holdout_after["objective"])
@@ -157,8 +159,7 @@ def equal_time(studies, budget: int, seeds: int, methods=("tuned", "cmaes", "tpe
     from tqdm.auto import tqdm
 
     from fsmc.studies import study as fstudy
-    from fsmc.tuning.baselines import baseline, check_methods
-    from fsmc.tuning.search import tune
+    from fsmc.tuning.baselines import check_methods
 
     if "tuned" not in methods:
         raise ValueError(f"--equal-time compares against fsmc.tune: --methods must include "
@@ -169,25 +170,16 @@ def equal_time(studies, budget: int, seeds: int, methods=("tuned", "cmaes", "tpe
     bar = tqdm(total=len(studies) * (seeds + 1) * len(methods), desc="tuner bench, equal time",
                unit="run", disable=not progress)
     for s, st in loaded.items():
-        est = st.values["tune"]["estimator"]
         for m in methods:  # compile every program these runs use
-            kw = dict(st.common_kwargs(), key=jax.random.key(10_000), holdout=holdout)
-            if m == "tuned":
-                tune(**kw, simulations=budget, estimator=est, progress=False)
-            else:
-                baseline(m, **kw, simulations=max(1, budget // 4), seed=0)
+            run_method(st, m, budget if m == "tuned" else max(1, budget // 4), 10_000, holdout)
             bar.update(1)
         for seed in range(seeds):
-            kw = dict(st.common_kwargs(), key=jax.random.key(seed), holdout=holdout)
-            t0 = time.perf_counter()
-            res = tune(**kw, simulations=budget, estimator=est, progress=False)
-            wall = time.perf_counter() - t0
+            res, wall, _ = run_method(st, "tuned", budget, seed, holdout)
             got = {"tuned": (res, wall)}
             bar.update(1)
             for m in others:
-                t0 = time.perf_counter()
-                r = baseline(m, **kw, simulations=UNLIMITED, seed=seed, wall_time_s=wall)
-                got[m] = (r, time.perf_counter() - t0)
+                r, w, _ = run_method(st, m, UNLIMITED, seed, holdout, wall_time_s=wall)
+                got[m] = (r, w)
                 bar.update(1)
             for m, (r, w) in got.items():
                 runs.append(dict(study=s, method=m, budget=budget, seed=seed,
@@ -366,6 +358,21 @@ def run(studies, budgets, seeds: int, methods, out=None, progress: bool = True,
     return result
 
 
+def _report(args, stem: str, result: dict) -> int:
+    """Write ``STEM.json`` (the result but its table) and ``STEM.md`` (the table) to
+    ``--out`` if given; print the table (``--json``: the rows)."""
+    import json
+
+    if args.out is not None:
+        from fsmc._files import OutputDir
+
+        with OutputDir(args.out, (f"{stem}.json", f"{stem}.md")) as od:
+            od.write_json(f"{stem}.json", {k: v for k, v in result.items() if k != "table"})
+            od.write_text(f"{stem}.md", result["table"] + "\n")
+    print(json.dumps(result["rows"], indent=2) if args.json else result["table"])
+    return 0
+
+
 def run_from_args(args) -> int:
     """``fsmc bench --tuners``: check the options, run, print the table."""
     import json
@@ -403,15 +410,7 @@ def run_from_args(args) -> int:
             result = equal_time(studies, budgets[0], args.seeds, methods, args.holdout)
         except ValueError as err:
             args.parser.error(str(err))
-        if args.out is not None:
-            from fsmc._files import OutputDir
-
-            with OutputDir(args.out, ("tuners_equal_time.json", "tuners_equal_time.md")) as od:
-                od.write_json("tuners_equal_time.json",
-                              {k: v for k, v in result.items() if k != "table"})
-                od.write_text("tuners_equal_time.md", result["table"] + "\n")
-        print(json.dumps(result["rows"], indent=2) if args.json else result["table"])
-        return 0
+        return _report(args, "tuners_equal_time", result)
     if args.wall:
         try:
             studies = names(args.studies) if args.studies else ["paper"]
@@ -425,14 +424,7 @@ def run_from_args(args) -> int:
             result = wall_times(studies, budgets, methods, devices)
         except ValueError as err:
             args.parser.error(str(err))
-        if args.out is not None:
-            from fsmc._files import OutputDir
-
-            with OutputDir(args.out, ("tuner_wall.json", "tuner_wall.md")) as od:
-                od.write_json("tuner_wall.json", {k: v for k, v in result.items() if k != "table"})
-                od.write_text("tuner_wall.md", result["table"] + "\n")
-        print(json.dumps(result["rows"], indent=2) if args.json else result["table"])
-        return 0
+        return _report(args, "tuner_wall", result)
     try:
         for s in studies:
             study_path(s)

@@ -277,9 +277,9 @@ class Problem:
         U = np.asarray(U, dtype=self.dtype)
         B, E = len(U), len(keys)
         def run():
-            take = np.minimum(np.arange(padded_rows(B, self.mesh)), B - 1)  # whole shares
-            f, g = self._grad_jit(put_rows(U[take], self.mesh), keys)
-            f, g = fetch(f)[:B], fetch(g)[:B]
+            # one chunk of whole shares per device (the last row repeated), cut back to B
+            f, g = in_chunks(lambda u: self._grad_jit(put_rows(u, self.mesh), keys), (U,),
+                             padded_rows(B, self.mesh))
             if not self.objective.criteria:
                 return f, g
             t, tg = self.term_and_grad(U)
