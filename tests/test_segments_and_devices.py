@@ -20,7 +20,7 @@ import fsmc
 from helpers import run_on_two_host_devices
 from fsmc.rollout.evaluation import rollout_metrics
 
-N = 301  # not a square: the checkpointed scan has a remainder
+N = 301  # no divisor near sqrt(N): the default segment (17) pads the scan to whole segments
 TM = np.array([[1.0, 1.0, 1.0], [1.0, -1.0, 0.0], [1.0, 0.0, -1.0]])
 
 
@@ -38,6 +38,12 @@ def numpy_metrics_of(traj) -> dict:
         "rms_force": np.sqrt(np.mean(force**2)),
         "chattering": np.mean(np.abs(np.diff(force, axis=0))),
     }
+
+
+def test_default_segment_divides_where_it_can():
+    from fsmc.rollout.driver import default_segment
+    assert [default_segment(n) for n in (1, 7, 150, 200, 3000, 10000, 20000)] == [1, 1, 10, 10, 50, 100, 125]
+    assert default_segment(N) == 17 and default_segment(302) == 17  # 2 x 151: padded
 
 
 @pytest.mark.parametrize("segment", [None, 1, 7, 100, N])

@@ -12,7 +12,12 @@ What is kept of each sample is the caller's: ``observe(acc, sample, x) -> (acc, 
 running sums (`fsmc.rollout.evaluation`) or returns the rows of a trajectory
 (`fsmc.rollout.simulation`). With ``segment`` the scan is split into segments of that many
 samples whose insides are recomputed in the backward pass (`jax.checkpoint`), so reverse-mode
-memory grows like ``N/S + S`` rather than N.
+memory grows like ``N/S + S`` rather than N. The step is compiled once, inside the segment:
+where S does not divide N the samples are padded to whole segments and the padded steps are
+skipped (a `lax.cond` on a per-sample flag) rather than run by a second scan after the last
+whole segment, which would compile the step a second time (about a quarter of the program's
+compile time on the paper loop). The default S is a divisor of N near sqrt(N) where one lies
+within a factor of 2, so the usual horizons need no padding.
 """
 
 from __future__ import annotations
@@ -27,8 +32,17 @@ from fsmc.rollout.step import Inputs, Loop, Prepared, State
 
 
 def default_segment(n: int) -> int:
-    """Segment length of the checkpointed scan: about sqrt(N), at least 1."""
-    return max(1, int(math.isqrt(n)))
+    """Segment length of the checkpointed scan: about sqrt(N), at least 1.
+
+    The divisor of N nearest sqrt(N) where one lies in [sqrt(N)/2, 2 sqrt(N)] (whole segments,
+    no padded steps; memory still within 2.5 sqrt(N) samples), else floor(sqrt(N)).
+    """
+    n = int(n)
+    root = math.isqrt(n)
+    if root < 1:
+        return 1
+    near = [d for d in range(max(1, (root + 1) // 2), 2 * root + 1) if n % d == 0]
+    return min(near, key=lambda d: (abs(d * d - n), d)) if near else root
 
 
 def _freeze(diverged, old: State, new: State) -> State:
@@ -58,14 +72,26 @@ def rollout(loop: Loop, p: Prepared, state0: State, xs: Inputs, observe: Callabl
         carry, outs = jax.lax.scan(body, carry, xs)
         return (*carry, outs)
 
-    def run(c, part):
-        return jax.lax.scan(lambda cc, xx: (body(cc, xx)[0], None), c, part)[0]
+    n_seg = -(-n // segment)
+    pad = n_seg * segment - n
+    if pad:  # padded samples repeat the last one and are skipped
+        xs = jax.tree_util.tree_map(
+            lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), xs)
+        real = jnp.arange(n_seg * segment) < n
 
-    n_seg = n // segment
-    head = jax.tree_util.tree_map(
-        lambda a: a[: n_seg * segment].reshape((n_seg, segment) + a.shape[1:]), xs)
+        def inner(cc, xx):
+            x, keep = xx
+            return jax.lax.cond(keep, lambda: body(cc, x)[0], lambda: cc), None
+
+        xs = (xs, real)
+    else:
+        def inner(cc, xx):
+            return body(cc, xx)[0], None
+
+    def run(c, part):
+        return jax.lax.scan(inner, c, part)[0]
+
+    parts = jax.tree_util.tree_map(lambda a: a.reshape((n_seg, segment) + a.shape[1:]), xs)
     seg_fn = jax.checkpoint(run, prevent_cse=False)
-    carry = jax.lax.scan(lambda c, part: (seg_fn(c, part), None), carry, head)[0]
-    if n - n_seg * segment:
-        carry = run(carry, jax.tree_util.tree_map(lambda a: a[n_seg * segment:], xs))
+    carry = jax.lax.scan(lambda c, part: (seg_fn(c, part), None), carry, parts)[0]
     return (*carry, None)
