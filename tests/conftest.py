@@ -67,3 +67,60 @@ def pytest_unconfigure(config):
     """The process that made the run's compilation cache removes it (not an xdist worker)."""
     if _OWN_CACHE and not hasattr(config, "workerinput"):
         shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+
+
+# FSMC_SUITE_PROFILE=DIR: each process of the run writes DIR/<worker>.json with, per test, its
+# wall time and the time this process spent tracing, lowering and compiling JAX programs (a
+# subprocess's compilations are its own and not counted). For finding where the suite's time
+# goes; off by default.
+_PROFILE_DIR = os.environ.get("FSMC_SUITE_PROFILE")
+if _PROFILE_DIR:
+    import json
+    import re
+    import time
+
+    from jax import monitoring
+
+    _PROFILE = {}
+    _CURRENT = ["(collection)"]
+
+    def _record(event, seconds, **_):
+        row = _PROFILE.setdefault(_CURRENT[0], {})
+        key = event.rsplit("/", 1)[-1]
+        row[key] = row.get(key, 0.0) + seconds
+        if key == "backend_compile_duration":
+            row["compiles"] = row.get("compiles", 0) + 1
+
+    monitoring.register_event_duration_secs_listener(_record)
+
+    import logging
+
+    class _CompileLog(logging.Handler):
+        """jax_log_compiles' "Finished XLA compilation of NAME in S sec", summed per NAME."""
+
+        pattern = re.compile(r"Finished XLA compilation of (.+) in ([0-9.e+-]+) sec")
+
+        def emit(self, record):
+            match = self.pattern.search(record.getMessage())
+            if match:
+                row = _PROFILE.setdefault(_CURRENT[0], {}).setdefault("programs", {})
+                name = match.group(1)
+                row[name] = row.get(name, 0.0) + float(match.group(2))
+
+    jax.config.update("jax_log_compiles", True)
+    _log = logging.getLogger("jax._src.dispatch")
+    _log.addHandler(_CompileLog())
+    _log.propagate = False
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        _CURRENT[0] = item.nodeid
+        start = time.perf_counter()
+        yield
+        _PROFILE.setdefault(item.nodeid, {})["wall"] = time.perf_counter() - start
+        _CURRENT[0] = "(between tests)"
+
+    def pytest_sessionfinish(session):
+        worker = getattr(session.config, "workerinput", {}).get("workerid", "main")
+        Path(_PROFILE_DIR).mkdir(parents=True, exist_ok=True)
+        (Path(_PROFILE_DIR) / f"{worker}.json").write_text(json.dumps(_PROFILE, indent=1))

@@ -376,8 +376,14 @@ def _build(kind, params, controller, objective, risk, spread, constraints=(), me
         return jax.jit(rows_over_devices(rows, mesh, batched=2))
     if kind == "grad":
         def one(u, keys, dyn):
-            f = lambda v: matrix(v[None], keys, dyn)[0]
-            return f(u), jax.jacfwd(f)(u)  # (E,), (E, d): forward mode, d tangents
+            def f(v):
+                y = matrix(v[None], keys, dyn)[0]
+                return y, y
+
+            # forward mode, d tangents: (E, d); the values (E,) are the primal of that same
+            # pass (has_aux), not a second rollout in the program
+            jac, y = jax.jacfwd(f, has_aux=True)(u)
+            return y, jac
 
         return jax.jit(rows_over_devices(jax.vmap(one, in_axes=(0, None, None)), mesh, batched=1))
     if kind in ("term", "term_grad"):
