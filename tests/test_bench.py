@@ -96,6 +96,7 @@ TINY = dict(
     axes_batch=2, axes_steps=10, real_axis_rows="combined",
     axes=(1, 3),  # n = 2, 6, 12 take the same path (and n = 12 compiles for 13 s); n = 12's
                   # dense-dot map is checked against the NumPy reference in test_reference_n_axes
+    compile_steps=(20, 23), compile_repeats=1,  # 23 is prime: no divisor near sqrt(23), padded
 )
 
 
@@ -113,6 +114,10 @@ def test_quick_path_tiny(tmp_path):
         assert row["reverse"]["peak_bytes"] > 0
     assert [row["batch"] for row in r["batch_sizes"]["rows"]] == [2, 4]
     assert set(r["axes"]["rows"]) == {"1", "3"}
+    comp = r["compile"]["rows"]
+    assert [(c["steps"], c["segment"], c["padded_steps"]) for c in comp] == [(20, 4, 0), (23, 4, 1)]
+    for c in comp:
+        assert c["forward_seconds"] > 0 and c["reverse_seconds"] > 0 and c["forward_fusions"] > 10
     assert (tmp_path / "throughput.png").stat().st_size > 1000
     assert json.loads((tmp_path / "bench.json").read_text())["dtype"] == "float64"
     table = bench.format_table(r)

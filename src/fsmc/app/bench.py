@@ -46,6 +46,7 @@ FULL = dict(
     batch_sizes=(16, 64, 256, 1024, 4096), batch_steps=2000, batch_numpy_steps=100,
     workers=True,  # fresh processes: one core, two host devices, peak RSS
     axes_batch=1024, axes_steps=2000, real_axis_rows="each",
+    compile_steps=(150, 151, 3000, 10_000), compile_repeats=3,
 )
 QUICK = dict(
     forward_batch=512, forward_steps=1000, numpy_steps=50, repeats=1,
@@ -54,6 +55,7 @@ QUICK = dict(
     memory_batch=16, memory_horizons=(0.05, 0.1, 0.2), rss=True,
     batch_sizes=(16, 64, 256), batch_steps=300, batch_numpy_steps=30, workers=True,
     axes_batch=64, axes_steps=300, real_axis_rows="combined",
+    compile_steps=(150, 151), compile_repeats=1,
 )
 
 
@@ -324,6 +326,10 @@ def run_benchmarks(sizes: dict = FULL, out: str | None = None) -> dict:
     if "axes_batch" in sizes:
         result["axes"] = bench_axes(sizes["axes_batch"], sizes["axes_steps"], sizes["repeats"],
                                     **({"axes": sizes["axes"]} if "axes" in sizes else {}))
+    if "compile_steps" in sizes:  # last: it empties this process's compiled programs
+        from fsmc.app.bench_gradient import bench_compile
+
+        result["compile"] = bench_compile(sizes["compile_steps"], sizes.get("compile_repeats", 1))
     result["wall_seconds"] = time.perf_counter() - t0
     if out is not None:
         os.makedirs(out, exist_ok=True)
@@ -379,6 +385,12 @@ def format_table(r: dict) -> str:
         rs = m["rss_reverse"]
         lines.append(row(f"memory: whole-process peak RSS, reverse, {rs['batch']} x {rs['steps']}",
                          f"{rs['peak_rss_mb']:.0f} MiB"))
+    for c in r.get("compile", {}).get("rows", []):
+        pad = f", {c['padded_steps']} padded" if c["padded_steps"] else ""
+        lines.append(row(f"compile, one run of {c['steps']} samples (segment {c['segment']}{pad}): "
+                         "forward / gradient",
+                         f"{c['forward_seconds']:.2f} s / {c['reverse_seconds']:.2f} s, "
+                         f"{c['forward_fusions']} fusions"))
     if "axes" in r:
         from fsmc.app.bench_axes import format_rows
 

@@ -1,7 +1,10 @@
 """Gradient cost and memory for ``fsmc bench``: reverse mode through the checkpointed scan
-and forward mode, for one run (`fsmc.evaluate`) and a leg-first batch."""
+and forward mode, for one run (`fsmc.evaluate`) and a leg-first batch; and the time XLA
+takes to compile the loop and its gradient."""
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 
@@ -104,3 +107,47 @@ def bench_memory(batch: int, horizons, rss: bool = True) -> dict:
     return out
 
 
+
+
+# --- Compile time ----------------------------------------------------------------------
+
+
+def bench_compile(steps=(150, 151, 3000), repeats: int = 3) -> dict:
+    """Seconds XLA takes to compile one run of the paper loop (`gradient_fns`' ``forward``:
+    running sums through the checkpointed scan) and its reverse-mode gradient, per horizon of
+    ``steps`` samples, with the fusions (XLA's kernels) of the compiled forward program. Each
+    compile starts from empty caches, the persistent compilation cache off; median of
+    ``repeats``. Run it last: it empties this process's caches."""
+    import jax
+
+    from fsmc.rollout.driver import default_segment
+
+    rows = []
+    cache = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    try:
+        for n in steps:
+            plant, gains, scenario, ctrl, key = problem(1, int(n))
+            lp = log_params(gains, None)
+            fns = gradient_fns(plant, scenario, ctrl, key, None)
+            seg = default_segment(int(n))
+            row = dict(steps=int(n), segment=seg, padded_steps=-(-int(n) // seg) * seg - int(n))
+            for name in ("forward", "reverse"):
+                note(f"compile: {name}, {n} samples")
+                times = []
+                for _ in range(max(1, repeats)):
+                    jax.clear_caches()
+                    lowered = fns[name].lower(lp)
+                    t0 = time.perf_counter()
+                    compiled = lowered.compile()
+                    times.append(time.perf_counter() - t0)
+                row[f"{name}_seconds"] = float(np.median(times))
+                if name == "forward":
+                    row["forward_fusions"] = compiled.as_text().count(" fusion(")
+            rows.append(row)
+    finally:
+        jax.config.update("jax_enable_compilation_cache", cache)
+        jax.clear_caches()
+    return dict(repeats=repeats, rows=rows,
+                measures="lower(...).compile() of one paper-loop run (float per the process), "
+                         "median over repeats, each after jax.clear_caches()")
