@@ -107,8 +107,6 @@ def bench_memory(batch: int, horizons, rss: bool = True) -> dict:
     return out
 
 
-
-
 # --- Compile time ----------------------------------------------------------------------
 
 
@@ -120,7 +118,7 @@ def bench_compile(steps=(150, 151, 3000), repeats: int = 3) -> dict:
     ``repeats``. Run it last: it empties this process's caches."""
     import jax
 
-    from fsmc.rollout.driver import default_segment
+    from fsmc.rollout.driver import default_segment, padded_steps
 
     rows = []
     cache = jax.config.jax_enable_compilation_cache
@@ -131,7 +129,7 @@ def bench_compile(steps=(150, 151, 3000), repeats: int = 3) -> dict:
             lp = log_params(gains, None)
             fns = gradient_fns(plant, scenario, ctrl, key, None)
             seg = default_segment(int(n))
-            row = dict(steps=int(n), segment=seg, padded_steps=-(-int(n) // seg) * seg - int(n))
+            row = dict(steps=int(n), segment=seg, padded_steps=padded_steps(n, seg))
             for name in ("forward", "reverse"):
                 note(f"compile: {name}, {n} samples")
                 times = []

@@ -45,6 +45,11 @@ def default_segment(n: int) -> int:
     return min(near, key=lambda d: (abs(d * d - n), d)) if near else root
 
 
+def padded_steps(n: int, segment: int) -> int:
+    """The samples `rollout` adds to ``n`` to fill whole segments of ``segment`` (skipped)."""
+    return -(-int(n) // int(segment)) * int(segment) - int(n)
+
+
 def _freeze(diverged, old: State, new: State) -> State:
     return jax.tree_util.tree_map(lambda o, n: jnp.where(diverged, o, n), old, new)
 
@@ -72,8 +77,8 @@ def rollout(loop: Loop, p: Prepared, state0: State, xs: Inputs, observe: Callabl
         carry, outs = jax.lax.scan(body, carry, xs)
         return (*carry, outs)
 
-    n_seg = -(-n // segment)
-    pad = n_seg * segment - n
+    pad = padded_steps(n, segment)
+    n_seg = (n + pad) // segment
     if pad:  # padded samples repeat the last one and are skipped
         xs = jax.tree_util.tree_map(
             lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), xs)
