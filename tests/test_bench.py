@@ -107,6 +107,12 @@ def test_quick_path_tiny(tmp_path):
     assert f["numpy_agreement_rms_error"] < 1e-10  # float64 in the test suite
     assert set(r["configurations"]["relative_to_paper"]) >= {"force observer", "nonlinear function map",
                                                            "two-inertia + lag + delay of 2"}
+    c = r["configurations"]
+    assert c["paper_rate_after_over_before"] > 0
+    # each configuration against the geometric mean of the paper rate before and after
+    base = c["config_steps_per_s"]["paper (dob_function)"] * c["paper_rate_after_over_before"] ** 0.5
+    for name, rel in c["relative_to_paper"].items():
+        assert rel == pytest.approx(c["config_steps_per_s"][name] / base, rel=1e-12), name
     for g in r["gradient"].values():
         assert g["reverse_vs_jacfwd_max_rel_diff"] < 1e-8
     assert [row["steps"] for row in r["memory"]["horizons"]] == [20, 50]

@@ -202,9 +202,17 @@ def bench_configurations(batch: int, steps: int, tuner_batch: int, repeats: int 
         g = problem(b, steps)[1]
         rows[name] = _rate(_sweep_fn(plants.get(name, plant), g, scenario, c, key, env), b,
                            steps, repeats)[0]
-    base = rows["paper (dob_function)"]
+    # the paper loop once more at the end: this machine's speed drifts by tens of percent over
+    # a minute, so each configuration is compared with the geometric mean of the paper rate
+    # before and after, and the drift between the two is reported with them
+    note("configurations: paper (dob_function), again")
+    again = _rate(_sweep_fn(plant, problem(batch, steps)[1], scenario, ctrl, key, None), batch,
+                  steps, repeats)[0]
+    first = rows["paper (dob_function)"]
+    base = (first * again) ** 0.5
     return dict(batch=batch, steps=steps, config_steps_per_s=rows,
-                relative_to_paper={k: v / base for k, v in rows.items()})
+                relative_to_paper={k: v / base for k, v in rows.items()},
+                paper_rate_after_over_before=again / first)
 
 
 # --- 5. Throughput against batch size -----------------------------------------------------
@@ -373,6 +381,8 @@ def format_table(r: dict) -> str:
     for name, rel in c["relative_to_paper"].items():
         lines.append(row(f"configuration ({c['steps']} steps): {name} / paper",
                          f"{rel:.2f} ({_si(c['config_steps_per_s'][name])}/s)"))
+    lines.append(row(f"configuration ({c['steps']} steps): paper rate, measured again last / first",
+                     f"{c['paper_rate_after_over_before']:.2f}"))
     for label, gg in g.items():
         what = f"gradient, {'one run (evaluate)' if label == 'one_run' else 'batch of ' + str(gg['batch'])} x {gg['steps']}"
         lines.append(row(f"{what}: reverse / forward", f"{gg['reverse_over_forward']:.2f}x"))
