@@ -142,3 +142,21 @@ def test_console_script_help_lists_every_command():
                          text=True, check=True).stdout
     for cmd in ("reproduce", "tune", "sweep", "bench"):
         assert cmd in out
+
+
+def test_every_shipped_and_benchmark_study_builds_its_run():
+    """Each study file the package ships (the studies, the tuner benchmark's studies) loads and
+    builds its tuning run, and a benchmark study's header command, where it gives one, runs
+    that study."""
+    from fsmc.app.tuner_bench import BENCH_DIR
+
+    root = study.DEFAULT_STUDY.parent
+    paths = sorted(root.glob("*.toml")) + sorted(BENCH_DIR.glob("*.toml"))
+    assert len(paths) >= 8
+    for path in paths:
+        st = study.load(path)
+        kw = st.tune_kwargs(progress=False)
+        assert kw["plant"].n == kw["gains0"].n, path.name
+        head = path.read_text().split("\n[", 1)[0]
+        if path.parent == BENCH_DIR and "fsmc bench" in head:
+            assert f"--studies {path.stem} " in head, path.name
