@@ -16,14 +16,23 @@ os.environ.setdefault("NPROC", "1")
 
 # XLA's backend optimisation level 1 instead of the default 2: it compiles about 30 % faster
 # (three estimators' sweeps, simulations and gradients of the paper loop: 13.9 s -> 9.9 s)
-# and gave bit-identical results on those programs, quantised sensor included, so the suite
-# still checks the numbers users get. Not level 0: it compiles about 40 % faster but changes
-# results at about 1e-9 relative (no FMA contraction), and the shipped record, generated at
+# and gave bit-identical results on those programs, quantised sensor included. Not level 0:
+# it compiles about 40 % faster but changes results at about 1e-9 relative (no FMA contraction), and the shipped record, generated at
 # the default level, then differs from a fresh one by 1.3e-9 (tests/test_own_machine.py).
 # Subprocesses inherit the flag; a test that sets XLA_FLAGS for its own processes drops it.
+#
+# And the CPU backend's classic loop emitters instead of its MLIR fusion emitters
+# (--xla_cpu_use_fusion_emitters=false): the suite's programs compile about 30 % faster (the
+# paper loop's simulation 1.05 -> 0.75 s, its gradient 1.5 -> 1.05 s; a full run's compile
+# time 1042 -> 642 s, its wall time 963 -> 720 s). The results are not bit-identical (the
+# emitters round differently: 1e-17 to 1.3e-13 of the scale in float64), and the compiled
+# kernels run large batches slower (users keep the fusion emitters). So
+# tests/test_compiler_settings.py runs a set of these programs with users' settings in a
+# fresh process and checks them against this process's results.
+_SUITE_FLAGS = ("--xla_backend_optimization_level=1", "--xla_cpu_use_fusion_emitters=false")
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"),
-                                                     "--xla_backend_optimization_level=1"]))
+                                                     *_SUITE_FLAGS]))
 
 # One persistent compilation cache for every process of a run (the xdist workers, notebook
 # kernels, CLI and README subprocesses inherit the variables), in a fresh folder that the
