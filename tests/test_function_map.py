@@ -138,6 +138,35 @@ def test_nonlinear_map_jacobian_and_curvature_match_hand_derivatives():
                                    rtol=1e-10)
 
 
+
+def test_nonlinear_map_on_lanes_of_a_two_axis_batch_matches_each_point():
+    """The loop's lanes carry the batch's shape ((B, K) in a sweep), and lanes of different
+    shapes broadcast: each entry of every method equals the hand derivatives at that point."""
+    fm = fsmc.FunctionMap.nonlinear(phi_nl)
+    rng = np.random.default_rng(2)
+    shapes = ((4, 1), (1, 3), (4, 3))  # q's lanes, broadcasting to (4, 3)
+    q = tuple(rng.uniform(-3e-6, 3e-6, s) for s in shapes)
+    qd = tuple(rng.uniform(-1e-4, 1e-4, (4, 3)) for _ in range(3))
+    qdd = tuple(rng.uniform(-1e-2, 1e-2, (1, 3)) for _ in range(3))
+    u = tuple(rng.normal(size=(4, 1)) for _ in range(3))
+    lanes = lambda x: tuple(jnp.asarray(v) for v in x)
+    got = dict(phi=fm.phi(lanes(q)), velocity=fm.velocity(lanes(q), lanes(qd)),
+               curvature=fm.curvature(lanes(q), lanes(qd)),
+               acceleration=fm.acceleration(lanes(q), lanes(qd), lanes(qdd)),
+               to_robot=fm.to_robot(lanes(q), lanes(u)))
+    for name, out in got.items():
+        assert len(out) == 3 and all(np.shape(v) == (4, 3) for v in out), name
+    at = lambda x, i, j: np.array([np.broadcast_to(v, (4, 3))[i, j] for v in x])
+    for i in range(4):
+        for j in range(3):
+            qi, qdi, qddi, ui = at(q, i, j), at(qd, i, j), at(qdd, i, j), at(u, i, j)
+            want = dict(phi=phi_nl_np(qi), velocity=jac_nl(qi) @ qdi, curvature=curv_nl(qi, qdi),
+                        acceleration=jac_nl(qi) @ qddi + curv_nl(qi, qdi),
+                        to_robot=np.linalg.solve(jac_nl(qi), ui))
+            for name, w in want.items():
+                np.testing.assert_allclose(at(got[name], i, j), w, rtol=1e-10, atol=1e-22,
+                                           err_msg=f"{name} [{i}, {j}]")
+
 def test_nonlinear_acceleration_is_the_second_time_derivative_of_phi():
     """d^2/dt^2 Phi(q + qd t + qdd t^2/2) at t = 0 by a central difference of the NumPy map:
     J qdd + Jdot qd, the curvature term included (without it the difference is ~1e-3)."""

@@ -129,6 +129,27 @@ def solve_rows(a, b) -> tuple:
     return tuple(x)
 
 
+def _flat(method):
+    """Run a nonlinear map's lane method on one flat batch axis: every lane (all of one batch
+    shape after broadcasting) reshaped to (size,), the results reshaped back.
+
+    The loop's lanes carry the batch's shape, (B, K) in a sweep. Stacked into (B, K, n)
+    arrays for the user's ``phi`` (written for (n,) vectors) and its derivatives, a batch with
+    a trailing axis of 1 or 2 ran the map up to seven times slower than the same batch as one
+    axis (XLA:CPU on (4096, 1) against (4096,): the solve of `to_robot` 226 ms against 34 ms
+    for 2000 steps)."""
+
+    @functools.wraps(method)
+    def wrapper(self, *lanes):
+        if self.is_linear:
+            return method(self, *lanes)
+        shape = jnp.broadcast_shapes(*(jnp.shape(v) for ls in lanes for v in ls))
+        flat = [tuple(jnp.broadcast_to(v, shape).reshape(-1) for v in ls) for ls in lanes]
+        return tuple(v.reshape(shape) for v in method(self, *flat))
+
+    return wrapper
+
+
 def _both(method):
     """Let a lane-based method also take and return (..., n) arrays."""
 
@@ -220,6 +241,7 @@ class FunctionMap:
     # --- lane-based core (arrays (..., n) accepted too) ---------------------------------
 
     @_both
+    @_flat
     def phi(self, q):
         """Function coordinates of leg positions q."""
         if self.is_linear:
@@ -235,6 +257,7 @@ class FunctionMap:
         return self._vec(jax.jacfwd(self.phi_fn), "(n)->(n,n)")(q)
 
     @_both
+    @_flat
     def velocity(self, q, qd):
         """phid = J(q) qd."""
         if self.is_linear:
@@ -242,6 +265,7 @@ class FunctionMap:
         return split(self._vec(self._jvp, "(n),(n)->(n)")(join(q), join(qd)))
 
     @_both
+    @_flat
     def acceleration(self, q, qd, qdd):
         """phidd = J(q) qdd + Jdot(q, qd) qd."""
         if self.is_linear:
@@ -250,6 +274,7 @@ class FunctionMap:
         return tuple(a + b for a, b in zip(jv, self.curvature(q, qd)))
 
     @_both
+    @_flat
     def curvature(self, q, qd):
         """The ``Jdot qd`` term (zeros for a linear map)."""
         if self.is_linear:
@@ -265,6 +290,7 @@ class FunctionMap:
         return self.velocity(q, v)
 
     @_both
+    @_flat
     def to_robot(self, q, u):
         """Solve J(q) x = u for x: function space back to leg space."""
         if self.is_linear:
