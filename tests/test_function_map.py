@@ -348,3 +348,19 @@ def test_unrolled_solve_matches_lapack_with_pivoting(n):
     gb = jax.grad(g, argnums=(0, 1))(jnp.asarray(a[32:]), jnp.asarray(b[32:]))
     for u, v in zip(ga, gb):
         np.testing.assert_allclose(u, v, rtol=1e-8, atol=1e-10 * float(np.abs(v).max()))
+
+
+def test_dense_map_on_lanes_of_a_two_axis_batch_matches_numpy():
+    """A dense map of `DENSE_DOT` coordinates or more goes through one dot on a flat batch:
+    lanes of (B, K) shapes that broadcast give each point's ``matrix @ v``."""
+    from fsmc.model.function_map import DENSE_DOT, matvec_rows
+
+    n = DENSE_DOT + 2
+    rng = np.random.default_rng(3)
+    matrix = rng.uniform(0.5, 1.5, (n, n))
+    v = [rng.normal(size=(4, 1) if i % 2 else (1, 3)) for i in range(n)]
+    got = matvec_rows(tuple(tuple(float(x) for x in r) for r in matrix),
+                      tuple(jnp.asarray(a) for a in v))
+    want = np.einsum("ij,jab->iab", matrix, np.stack(np.broadcast_arrays(*v)))
+    assert len(got) == n and all(np.shape(g) == (4, 3) for g in got)
+    np.testing.assert_allclose(np.stack(got), want, rtol=1e-13)
