@@ -351,8 +351,8 @@ def test_unrolled_solve_matches_lapack_with_pivoting(n):
 
 
 def test_dense_map_on_lanes_of_a_two_axis_batch_matches_numpy():
-    """A dense map of `DENSE_DOT` coordinates or more goes through one dot on a flat batch:
-    lanes of (B, K) shapes that broadcast give each point's ``matrix @ v``."""
+    """A dense map of `DENSE_DOT` coordinates or more goes through one dot: lanes of (B, K)
+    shapes that broadcast give each point's ``matrix @ v``."""
     from fsmc.model.function_map import DENSE_DOT, matvec_rows
 
     n = DENSE_DOT + 2

@@ -77,12 +77,9 @@ def matvec_rows(matrix: tuple[tuple[float, ...], ...], entries) -> tuple:
     of `DENSE_DOT` or more coordinates (n^2 terms) is applied as one dot instead.
     """
     if len(matrix) >= DENSE_DOT and all(c != 0.0 for row in matrix for c in row):
-        # on one flat batch axis: (B, K, n) with a short K ran about 2.4x slower (see `_flat`)
-        entries = jnp.broadcast_arrays(*entries)
-        shape = entries[0].shape
-        x = jnp.stack([v.reshape(-1) for v in entries], axis=-1)
+        x = jnp.stack(jnp.broadcast_arrays(*entries), axis=-1)
         y = x @ jnp.asarray(matrix, dtype=x.dtype).T
-        return tuple(y[:, i].reshape(shape) for i in range(len(matrix)))
+        return tuple(y[..., i] for i in range(len(matrix)))
     rows = []
     for row in matrix:
         acc = None
