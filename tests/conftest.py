@@ -17,8 +17,9 @@ os.environ.setdefault("NPROC", "1")
 # XLA's backend optimisation level 1 instead of the default 2: it compiles about 30 % faster
 # (three estimators' sweeps, simulations and gradients of the paper loop: 13.9 s -> 9.9 s)
 # and gave bit-identical results on those programs, quantised sensor included. Not level 0:
-# it compiles about 40 % faster but changes results at about 1e-9 relative (no FMA contraction), and the shipped record, generated at
-# the default level, then differs from a fresh one by 1.3e-9 (tests/test_own_machine.py).
+# it compiles about 40 % faster but changes results at about 1e-9 relative (no FMA
+# contraction), and the shipped record, generated at the default level, then differs from a
+# fresh one by 1.3e-9 (tests/test_own_machine.py).
 # Subprocesses inherit the flag; a test that sets XLA_FLAGS for its own processes drops it.
 #
 # And the CPU backend's classic loop emitters instead of its MLIR fusion emitters
@@ -28,11 +29,14 @@ os.environ.setdefault("NPROC", "1")
 # emitters round differently: 1e-17 to 1.3e-13 of the scale in float64), and the compiled
 # kernels run large batches slower (users keep the fusion emitters). So
 # tests/test_compiler_settings.py runs a set of these programs with users' settings in a
-# fresh process and checks them against this process's results.
+# fresh process and checks them against this process's results; FSMC_SUITE_XLA_FLAGS names
+# the flags added here (empty where the caller set the level itself).
 _SUITE_FLAGS = ("--xla_backend_optimization_level=1", "--xla_cpu_use_fusion_emitters=false")
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"),
                                                      *_SUITE_FLAGS]))
+    os.environ["FSMC_SUITE_XLA_FLAGS"] = " ".join(_SUITE_FLAGS)
+os.environ.setdefault("FSMC_SUITE_XLA_FLAGS", "")
 
 # One persistent compilation cache for every process of a run (the xdist workers, notebook
 # kernels, CLI and README subprocesses inherit the variables), in a fresh folder that the

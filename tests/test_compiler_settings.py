@@ -9,9 +9,9 @@ process's:
 
 - float64: the trajectories of four configurations (the paper loop; a quantised, noisy
   sensor with eq. 8; a smooth contact with the force observer; a nonlinear map), the sweep
-  metrics of the second and third and the gradients of the first and third agree to 1e-12 of each array's scale. The two emitters round differently (they
-  contract and order floating-point operations differently), so the results are not
-  bit-identical: measured 1e-17 to 1.3e-13 of the scale, the largest in the chattering sum
+  metrics of the second and third and the gradients of the first and third agree to 1e-12
+  of each array's scale. The two emitters round differently (they contract and order
+  floating-point operations differently), so the results are not bit-identical: measured 1e-17 to 1.3e-13 of the scale, the largest in the chattering sum
   of a diverging run;
 - float32, the precision users run: the trajectory of the ideal-sensor loop under users'
   settings follows this process's float64 trajectory to 1e-5 of its amplitude, and the
@@ -28,7 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-SUITE_FLAGS = ("--xla_backend_optimization_level=1", "--xla_cpu_use_fusion_emitters=false")
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))  # the cases of test_one_loop and the runs of test_float32
+
 CASES = ("paper", "previous_hard_skew_noise_hold_3_n_sub_2", "contact_smooth_observer_dob_robot",
          "nonlinear_map_dob_function_exact")
 SWEPT = CASES[1:3]  # the quantised, noisy sensor; the contact
@@ -40,7 +42,6 @@ def produce(path: str) -> None:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
     import test_float32 as F
     import test_one_loop as T
 
@@ -75,13 +76,14 @@ def produce(path: str) -> None:
 
 def test_users_compiler_settings_give_the_suites_numbers(tmp_path):
     env = dict(os.environ)
-    assert all(f in env["XLA_FLAGS"].split() for f in SUITE_FLAGS)  # what conftest set
-    flags = [f for f in env.get("XLA_FLAGS", "").split() if f not in SUITE_FLAGS]
+    suite = env["FSMC_SUITE_XLA_FLAGS"].split()  # what conftest added to XLA_FLAGS
+    assert suite and all(f in env["XLA_FLAGS"].split() for f in suite)
+    flags = [f for f in env["XLA_FLAGS"].split() if f not in suite]
     env["XLA_FLAGS"] = " ".join(flags)
     env["JAX_ENABLE_COMPILATION_CACHE"] = "false"
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     users = tmp_path / "users.npz"
-    code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+    code = (f"import sys; sys.path.insert(0, {str(HERE)!r}); "
             f"import test_compiler_settings as t; t.produce({str(users)!r})")
     run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          timeout=600)
@@ -102,8 +104,6 @@ def test_users_compiler_settings_give_the_suites_numbers(tmp_path):
 
     # users' float32 against this process's float64 reference
     import jax
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
     import test_float32 as F
 
     for ideal in (True, False):

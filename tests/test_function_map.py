@@ -138,7 +138,6 @@ def test_nonlinear_map_jacobian_and_curvature_match_hand_derivatives():
                                    rtol=1e-10)
 
 
-
 def test_nonlinear_map_on_lanes_of_a_two_axis_batch_matches_each_point():
     """The loop's lanes carry the batch's shape ((B, K) in a sweep), and lanes of different
     shapes broadcast: each entry of every method equals the hand derivatives at that point."""
@@ -166,6 +165,7 @@ def test_nonlinear_map_on_lanes_of_a_two_axis_batch_matches_each_point():
             for name, w in want.items():
                 np.testing.assert_allclose(at(got[name], i, j), w, rtol=1e-10, atol=1e-22,
                                            err_msg=f"{name} [{i}, {j}]")
+
 
 def test_nonlinear_acceleration_is_the_second_time_derivative_of_phi():
     """d^2/dt^2 Phi(q + qd t + qdd t^2/2) at t = 0 by a central difference of the NumPy map:

@@ -265,7 +265,6 @@ class FunctionMap:
         return split(self._vec(self._jvp, "(n),(n)->(n)")(join(q), join(qd)))
 
     @_both
-    @_flat
     def acceleration(self, q, qd, qdd):
         """phidd = J(q) qdd + Jdot(q, qd) qd."""
         if self.is_linear:
