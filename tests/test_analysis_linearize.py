@@ -194,11 +194,10 @@ REAL_FREQS = np.array([13.0, 130.0, 520.0])  # Hz, one per leg (the last near th
 
 @pytest.mark.parametrize("estimator, delay, sensor, ideal", [
     ("dob_function", 1, "motor", False), ("dob_robot", 2, "load", True),
-    ("none", 3, "load", True)])
+    ("none", 3, "load", True), ("dob_robot", 1, "motor", True)])
 def test_real_axis_response_is_the_simulated_steady_state(estimator, delay, sensor, ideal):
-    # (with the ideal sensor on the motor, the DOBs at g = 500 rad/s destabilise this
-    # resonance: |z| = 1.0013 with dob_robot and a delay of 1; the sensor's velocity filter
-    # keeps dob_function stable)
+    # (the ideal sensor on the motor reads the motor side in the linearisation too: the
+    # reduced model once read the load there, and called this loop unstable)
     ctrl = fsmc.Controller(estimator=estimator, ideal_sensor=ideal, delay=delay,
                            sensor_location=sensor)
     n = int(round((T_SETTLE + T_FIT) / DT))
@@ -229,3 +228,21 @@ def test_real_axis_response_is_the_simulated_steady_state(estimator, delay, sens
     h0 = an.frequency_response(rigid, REAL_FREQS, inputs=rigid.names("f_dis"), outputs=outs)
     lin0 = np.stack([np.asarray(h0)[i, :, i] for i in range(3)], axis=1)
     assert np.max(np.abs(lin0 - lin) / scale) > 1e-2
+
+
+@pytest.mark.parametrize("sensor", ["motor", "load"])
+def test_reduced_model_of_an_ideal_sensor_reads_the_sensed_side(sensor):
+    """With an ideal sensor the reduced model (q_meas = the sensed positions, not states) has
+    the full model's poles: the sensor reads the motor side of a compliant axis where it sits
+    there. A one-axis two-inertia plant, whose motor- and load-sensed loops differ."""
+    plant = fsmc.Plant.create(mass=[2.0], force_limit=1e6, load_mass=1.0,
+                              coupling_stiffness=1e6, coupling_damping=10.0)
+    ctrl = fsmc.Controller(function_map=fsmc.FunctionMap.identity(1), ideal_sensor=True,
+                           sensor_location=sensor)
+    gains = fsmc.Gains.create(1)
+    reduced = np.asarray(an.poles(an.linearize(plant, gains, controller=ctrl)).z)
+    full = np.asarray(an.poles(an.linearize(plant, gains, controller=ctrl, reduce=False)).z)
+    full = full[np.abs(full) > 1e-9]  # the full model's extra (zero) modes of q_meas, qd_meas
+    np.testing.assert_allclose(np.sort_complex(reduced), np.sort_complex(full), rtol=1e-9, atol=1e-12)
+    # and the loop the simulator runs: motor sensed decays, load sensed grows
+    assert (np.max(np.abs(reduced)) < 1) == (sensor == "motor")

@@ -461,8 +461,13 @@ def _linearize(plant, gains, dt, environment, at, controller, n_sub, reduce, mov
     state0 = loop.init(p, sc0)
     ideal = controller.ideal_sensor
     if reduce and ideal:
+        # an ideal sensor reads what the simulator's does: the motor side of a compliant axis
+        # with sensor_location="motor", else the task output (`Loop._sensed`)
         project = lambda s: s._replace(q_meas=None, qd_meas=None)
-        embed = lambda r: r._replace(q_meas=r.q, qd_meas=r.qd)
+
+        def embed(r):
+            q_s, qd_s = loop._sensed(p, r.q, r.qd, r.extra)
+            return r._replace(q_meas=q_s, qd_meas=qd_s)
     else:
         project = embed = lambda s: s
     x0, unravel = ravel_pytree(project(state0))
