@@ -123,10 +123,12 @@ def test_delay_margin_is_where_the_delayed_loop_goes_unstable(gains):
 
 
 def test_unstable_loop_has_zero_margins():
-    # dob_robot with an ideal sensor on the motor destabilises this transmission
+    # dob_robot with an ideal sensor on the load (across the resonance from the actuator)
+    # destabilises this transmission; on the motor it is stable
     lin = an.linearize(fsmc.paper_plant().replace(quantum=0.0, coulomb=0.0, **REAL),
                        fsmc.paper_gains(), controller=fsmc.Controller(
-                           estimator="dob_robot", ideal_sensor=True, delay=1))
+                           estimator="dob_robot", ideal_sensor=True, delay=1,
+                           sensor_location="load"))
     assert np.max(np.abs(np.linalg.eigvals(np.asarray(lin.A)))) > 1.0
     dm = an.disk_margins(lin, freqs=FREQS, multiloop=False)
     assert not bool(dm.stable) and float(dm.multiloop) == 0.0
