@@ -63,3 +63,23 @@ def test_float32_quantised_metrics_agree_with_float64(estimator):
     _, m64 = _run(True, estimator, False)
     for name in m64:
         np.testing.assert_allclose(m32[name], m64[name], rtol=3e-3, err_msg=name)
+
+
+def test_float32_disk_margins_agree_with_float64():
+    """The multiloop disk margin in float32 (the D-scaling's start once put NaN in it where
+    float32 rounds a weak coupling to an exact zero) against float64, per estimator; the
+    float64 values checked against python-control in tests/test_robustness.py."""
+    from fsmc import analysis as an
+
+    for estimator in ESTIMATORS + ("none",):
+        out = []
+        for x64 in (False, True):
+            with jax.enable_x64(x64):
+                lin = an.linearize(fsmc.paper_plant(), fsmc.paper_gains(),
+                                   controller=fsmc.Controller(estimator=estimator))
+                dm = an.disk_margins(lin)
+                out.append((np.asarray(dm.loop_at_a_time, np.float64), float(dm.multiloop)))
+        (loop32, multi32), (loop64, multi64) = out
+        assert np.isfinite(multi32) and np.all(np.isfinite(loop32)), estimator
+        np.testing.assert_allclose(multi32, multi64, rtol=1e-4, err_msg=estimator)
+        np.testing.assert_allclose(loop32, loop64, rtol=1e-4, err_msg=estimator)

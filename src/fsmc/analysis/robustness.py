@@ -184,15 +184,21 @@ def mu_upper(m: jax.Array, steps: int = MU_STEPS, polish: bool = True) -> jax.Ar
         top = jnp.max(s)
         return top * (1.0 + jnp.log(jnp.sum(jnp.exp(t * (s / top - 1.0)))) / t)
 
-    # Osborne's balancing as a start (row and column norms equal: the Frobenius-optimal D)
+    # Osborne's balancing as a start (row and column norms equal: the Frobenius-optimal D).
+    # A row or column without off-diagonal entries (exact zeros, as float32 rounds a weak
+    # coupling) would send its scaling to infinity; the floor and the bound on the
+    # log-scalings (exp(2 bound) times the entries stays finite) keep it a finite, valid D.
+    real = jnp.real(m).dtype
+    tiny, bound = jnp.finfo(real).tiny, 0.125 * float(np.log(jnp.finfo(real).max))
+
     def osborne(d, _):
         e = jnp.exp(d)
         a = jnp.abs(m) * (e[:, None] / e[None, :])
         off = a * (1.0 - jnp.eye(n))
         r, c = jnp.sum(off**2, axis=1), jnp.sum(off**2, axis=0)
-        return d + 0.25 * (jnp.log(c + 1e-300) - jnp.log(r + 1e-300)), None
+        return jnp.clip(d + 0.25 * (jnp.log(c + tiny) - jnp.log(r + tiny)), -bound, bound), None
 
-    d = jax.lax.scan(osborne, jnp.zeros(n, jnp.real(m).dtype), None, length=20)[0]
+    d = jax.lax.scan(osborne, jnp.zeros(n, real), None, length=20)[0]
     d = d - d[0]
     if steps == 0:  # Osborne's scaling only: a valid, slightly conservative bound
         return jnp.sqrt(jnp.max(sv2(d, value_of)))
