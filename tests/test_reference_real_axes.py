@@ -149,6 +149,22 @@ def test_delay_holds_zeros_first():
     assert np.all(np.abs(f[3]) > 0)
 
 
+def test_create_defaults_the_nominal_mass_to_the_moving_mass():
+    """Plant.create's mass_nominal is mass, or mass + load_mass for a two-inertia axis (the
+    mass that moves below the resonance); one given is kept."""
+    two = fsmc.Plant.create(mass=[2.0, 3.0], force_limit=10.0, load_mass=[1.0, 0.0],
+                            coupling_stiffness=1e4)
+    np.testing.assert_array_equal(np.asarray(two.mass_nominal), [3.0, 3.0])
+    scalar = fsmc.Plant.create(mass=[2.0, 3.0], force_limit=10.0, load_mass=0.5,
+                               coupling_stiffness=1e4)
+    np.testing.assert_array_equal(np.asarray(scalar.mass_nominal), [2.5, 3.5])
+    given = fsmc.Plant.create(mass=[2.0, 3.0], force_limit=10.0, load_mass=0.5,
+                              coupling_stiffness=1e4, mass_nominal=2.2)
+    np.testing.assert_array_equal(np.asarray(given.mass_nominal), [2.2, 2.2])
+    rigid = fsmc.Plant.create(mass=[2.0, 3.0], force_limit=10.0)
+    np.testing.assert_array_equal(np.asarray(rigid.mass_nominal), [2.0, 3.0])
+
+
 def test_real_axis_errors_name_the_field():
     with pytest.raises(ValueError, match="coupling_stiffness must be positive"):
         fsmc.simulate(fsmc.Plant.create(mass=[1.0], force_limit=10.0, load_mass=0.5),

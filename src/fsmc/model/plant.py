@@ -142,7 +142,8 @@ class Plant(Record):
     def create(cls, *, mass, force_limit, **fields) -> "Plant":
         """A plant of n axes, n the length of ``mass`` [kg]; scalar fields broadcast to n.
 
-        Omitted fields: ``mass_nominal = mass`` (the controller knows the masses), no
+        Omitted fields: ``mass_nominal = mass`` (the controller knows the masses), or
+        ``mass + load_mass`` for a two-inertia axis (the moving mass below the resonance), no
         friction, gravity load or sensor noise, ``quantum = 0`` (an ideal position sensor),
         ``v_s = 1e-5`` m/s. A field that is not a real number, or an array whose length is
         not n, is a `ValueError` naming it.
@@ -172,7 +173,13 @@ class Plant(Record):
             if specs[k].per_axis and tuple(v.shape) != (n,):
                 raise ValueError(f"Plant.{k} has shape {tuple(v.shape)} but mass has n = {n} "
                                  f"axes; give a number or ({n},) values")
-        return cls(**out, dynamics=_with_dynamics(None, dyn, n))
+        dynamics = _with_dynamics(None, dyn, n)
+        if "mass_nominal" not in fields and dynamics is not None and \
+                dynamics.load_mass is not None:
+            # (a negative or NaN load mass is refused by its own name, before any run)
+            load = jnp.broadcast_to(dynamics.load_mass, (n,))
+            out["mass_nominal"] = jnp.where(load >= 0, out["mass"] + load, out["mass"])
+        return cls(**out, dynamics=dynamics)
 
 
 def paper_plant(
