@@ -364,3 +364,18 @@ def test_dense_map_on_lanes_of_a_two_axis_batch_matches_numpy():
     want = np.einsum("ij,jab->iab", matrix, np.stack(np.broadcast_arrays(*v)))
     assert len(got) == n and all(np.shape(g) == (4, 3) for g in got)
     np.testing.assert_allclose(np.stack(got), want, rtol=1e-13)
+
+
+@pytest.mark.parametrize("phi, shape", [(lambda q: jnp.stack([q[0], q[1], q[0]]), r"\(3,\)"),
+                                        (lambda q: q[0] * q[1], r"\(\)")])
+def test_a_nonlinear_map_of_another_size_is_refused_naming_both(phi, shape):
+    """A nonlinear map's phi must give (n,) for the plant's n axes: checked on the shapes
+    alone, before anything compiles, naming both sizes."""
+    plant = fsmc.Plant.create(mass=[1.0, 2.0], force_limit=10.0)
+    z = np.zeros((5, 2))
+    sc = fsmc.Scenario.from_arrays(1e-4, z, z, z, z)
+    ctrl = fsmc.Controller(function_map=fsmc.FunctionMap.nonlinear(phi))
+    with pytest.raises(ValueError, match=rf"phi of shape {shape} for a q of shape \(2,\).*n = 2"):
+        fsmc.simulate(plant, fsmc.Gains.create(2), sc, controller=ctrl)
+    with pytest.raises(ValueError, match="n = 2"):
+        fsmc.evaluate(plant, fsmc.Gains.create(2), sc, controller=ctrl)

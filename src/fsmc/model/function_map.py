@@ -224,6 +224,17 @@ class FunctionMap:
                     "Controller(function_map=fsmc.FunctionMap.linear(J)) with an (n, n) J)"
                     if self.matrix == EQ26 else "")
             raise ValueError(f"the function map is ({m}, {m}) but {where} has n = {n} axes{hint}")
+        if self.matrix is None:  # a nonlinear map: the shape phi gives an (n,) q, traced only
+            try:
+                out = jax.eval_shape(self.phi_fn, jax.ShapeDtypeStruct((n,), jnp.result_type(float)))
+            except Exception as e:  # noqa: BLE001 - the user's function failed on an (n,) q
+                raise ValueError(f"the nonlinear function map fails on a q of {where}'s n = {n} "
+                                 f"axes: {type(e).__name__}: {e}") from None
+            shape = getattr(out, "shape", None)
+            if shape != (n,):
+                raise ValueError(f"the nonlinear function map gives phi of shape {shape} for a q "
+                                 f"of shape ({n},), but {where} has n = {n} axes: phi must map "
+                                 f"(n,) to (n,)")
 
     @functools.cached_property
     def inverse_matrix(self) -> tuple[tuple[float, ...], ...]:
