@@ -439,3 +439,30 @@ def test_hybrid_matrix_refuses_what_it_cannot_read(machine, pair_models):
         fsmc.analysis.transparency(lin, [10.0, 1.0])
     with pytest.raises(ValueError, match=r"tol must be a positive number"):
         fsmc.analysis.transparency(lin, [1.0, 10.0], tol=0.0)
+
+
+def test_a_traced_hand_path_gets_the_central_difference_velocity():
+    """`Scenario.with_hand` without a velocity under jit (the path a tracer): the velocity by
+    the same second-order central differences as numpy.gradient, so the run equals the
+    eager one."""
+    from fsmc.model.scenario import _central_differences
+
+    for n in (1, 2, 3, 9):
+        x = np.random.default_rng(n).normal(size=n)
+        ref = (np.gradient(x, 1e-4, edge_order=2) if n >= 3 else
+               np.gradient(x, 1e-4) if n == 2 else np.zeros(1))
+        got = np.asarray(jax.jit(_central_differences)(jnp.asarray(x), 1e-4))
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.max(np.abs(ref)))
+    pair = fsmc.machines.get("bilateral")
+    sc = bilateral.push(horizon=0.08)
+    ctrl = fsmc.Controller(function_map=pair.function_map, roles=("motion", "force"))
+    op = fsmc.Operator.create(stiffness=400.0, damping=8.0)
+    run = lambda hp: fsmc.evaluate(pair.plant, pair.gains, sc.with_hand(hp), controller=ctrl,
+                                   operator=op)
+    hp = np.asarray(sc.hand_path)
+    traced, eager = jax.jit(run)(jnp.asarray(hp)), run(hp)
+    assert set(traced) == set(eager)
+    for k in eager:
+        np.testing.assert_allclose(np.asarray(traced[k], float), np.asarray(eager[k], float),
+                                   rtol=1e-10, err_msg=k)
+    assert float(eager["rms_error"]) > 0

@@ -168,7 +168,10 @@ class Scenario(Record):
         if jnp.ndim(path) != 1 or jnp.shape(path)[0] != n_steps:
             raise ValueError(f"Scenario.hand_path must have shape ({n_steps},) (one value per "
                              f"sample), got {tuple(jnp.shape(path))}")
-        if hand_velocity is None:
+        if hand_velocity is None and isinstance(path, jax.core.Tracer) or \
+                isinstance(self.dt, jax.core.Tracer) and hand_velocity is None:
+            hand_velocity = _central_differences(path, self.dt)  # the same formula, traced
+        elif hand_velocity is None:
             x = np.asarray(path, dtype=float)
             dt = float(self.dt)
             vel = (np.gradient(x, dt, edge_order=2) if n_steps >= 3 else
@@ -326,3 +329,18 @@ def function_disturbance(plant, d_phi, function_map: FunctionMap = PAPER_MAP, *,
     m = jnp.reshape(plant.mass_nominal if masses is None else jnp.asarray(masses, dtype=float),
                     (1,) * (d_phi.ndim - 1) + (plant.n,))
     return (d_phi @ inv.T) * m
+
+
+def _central_differences(x, dt):
+    """`numpy.gradient(x, dt, edge_order=2)` (one-sided second order at the ends; first order
+    for two samples, zero for one) in JAX, for a traced path."""
+    n = x.shape[0]
+    if n == 1:
+        return jnp.zeros_like(x)
+    if n == 2:
+        d = (x[1] - x[0]) / dt
+        return jnp.stack([d, d])
+    inner = (x[2:] - x[:-2]) / (2 * dt)
+    first = (-3 * x[0] + 4 * x[1] - x[2]) / (2 * dt)
+    last = (3 * x[-1] - 4 * x[-2] + x[-3]) / (2 * dt)
+    return jnp.concatenate([first[None], inner, last[None]])
