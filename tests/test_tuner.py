@@ -227,6 +227,12 @@ def test_one_set_of_defaults():
     (dict(key=0), "key must be one PRNG key"),
     (dict(params=("alpha",)), "alpha"),
     (dict(params=("Gamma",)), "Gamma"),
+    (dict(objective=None), "objective must be a metric name"),
+    (dict(objective=3), "objective must be a metric name"),
+    (dict(objective=("rms_error", "effort"), weights="ab"), "weights must be numbers"),
+    (dict(objective=("rms_error", "effort"), weights=(1.0, None)), "weights must be numbers"),
+    (dict(holdout_plant=fsmc.Plant.create(mass=[1.0, 1.0], force_limit=1.0)),
+     "holdout_plant has n = 2 axes but the plant has n = 3"),
 ])
 def test_bad_tune_options_are_rejected_by_name(kwargs, match):
     g = GAINS.replace(alpha=jnp.zeros(3)) if kwargs.get("params") == ("alpha",) else GAINS

@@ -115,11 +115,27 @@ def make_objective(objective, weights=None) -> Objective:
         if weights is not None:
             raise ValueError("weights apply to metric names, not to a callable objective")
         return Objective(getattr(objective, "__name__", "callable"), _trajectory_objective(objective))
+    def as_weights(values):
+        try:
+            if isinstance(values, (str, bytes)):
+                raise TypeError
+            out = tuple(float(w) for w in values)
+        except (TypeError, ValueError):
+            raise ValueError(f"weights must be numbers, one per objective (a sequence or a dict "
+                             f"name -> weight), got {weights!r}") from None
+        if any(isinstance(w, bool) for w in values):
+            raise ValueError(f"weights must be numbers, got {weights!r}")
+        return out
+
     if isinstance(weights, dict):
-        names, ws = tuple(weights), tuple(float(w) for w in weights.values())
+        names, ws = tuple(weights), as_weights(list(weights.values()))
     else:
+        if not isinstance(objective, str) and not (
+                isinstance(objective, (list, tuple)) and all(isinstance(n, str) for n in objective)):
+            raise ValueError(f"objective must be a metric name, a sequence of names or a callable "
+                             f"Trajectory -> scalar, got {objective!r}")
         names = (objective,) if isinstance(objective, str) else tuple(objective)
-        ws = (1.0,) * len(names) if weights is None else tuple(float(w) for w in weights)
+        ws = (1.0,) * len(names) if weights is None else as_weights(weights)
     if not names:
         raise ValueError("objective must name at least one metric")
     if len(ws) != len(names):

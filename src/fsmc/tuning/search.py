@@ -115,6 +115,10 @@ def setup(plant, gains0, scenario, controller, environment, params, objective, w
         raise ValueError(f"plant_spread must be a number in [0, 1), got {plant_spread!r}")
     if holdout_plant is not None:
         check_plant(holdout_plant)
+        if holdout_plant.n != plant.n:
+            raise ValueError(f"holdout_plant has n = {holdout_plant.n} axes but the plant has "
+                             f"n = {plant.n}: the held-out runs use the same controller and "
+                             f"scenario")
     obj = make_objective(objective, weights)
     from fsmc.tuning import constraints as cons
 
