@@ -14,6 +14,7 @@ n-axis reference (1e-10 of each column's peak, float64).
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -185,3 +186,21 @@ def test_real_axis_errors_name_the_field():
         fsmc.Controller(delay=1.0)
     with pytest.raises(ValueError, match="sensor_location"):
         fsmc.Controller(sensor_location="shaft")
+
+
+def test_numpy_and_jax_scalars_are_accepted_where_numbers_are():
+    """A delay given as a NumPy integer, a smooth-contact width as a NumPy or JAX scalar: the
+    same static value as the Python number (and a bool, a string, an array, NaN refused)."""
+    assert fsmc.Controller(delay=np.int64(2)) == fsmc.Controller(delay=2)
+    assert type(fsmc.Controller(delay=np.int32(1)).delay) is int
+    for bad in (True, 1.0, np.float64(2.0), -1, 65):
+        with pytest.raises(ValueError, match="Controller.delay"):
+            fsmc.Controller(delay=bad)
+    ref = fsmc.Environment.create(0.01, 1e4, 1.0, mode="smooth", width=1e-6)
+    for w in (np.float32(1e-6), jnp.float64(1e-6), np.float64(1e-6)):
+        env = fsmc.Environment.create(0.01, 1e4, 1.0, mode="smooth", width=w)
+        assert type(env.width) is float and env.width == pytest.approx(1e-6, rel=1e-6)
+    assert ref.width == 1e-6
+    for bad in (True, "1e-6", np.array([1e-6]), np.nan, 0.0, 1j, None):
+        with pytest.raises(ValueError, match="Environment.width"):
+            fsmc.Environment.create(0.01, 1e4, 1.0, mode="smooth", width=bad)

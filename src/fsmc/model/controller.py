@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 
 from fsmc.model import estimators, smc
 from fsmc.model.function_map import PAPER_MAP, FunctionMap
@@ -71,10 +72,11 @@ class Controller:
         _choice("saturation", self.saturation, SATURATION)
         _choice("force_sensor", self.force_sensor, FORCE_SENSORS)
         _choice("sensor_location", self.sensor_location, SENSOR_LOCATIONS)
-        if (isinstance(self.delay, bool) or not isinstance(self.delay, int)
+        if (isinstance(self.delay, bool) or not isinstance(self.delay, numbers.Integral)
                 or not 0 <= self.delay <= MAX_DELAY):
             raise ValueError(f"Controller.delay must be a whole number of samples in "
                              f"[0, {MAX_DELAY}], got {self.delay!r}")
+        object.__setattr__(self, "delay", int(self.delay))  # a NumPy integer too, kept as int
         if self.roles is not None:
             if isinstance(self.roles, str) or not isinstance(self.roles, (tuple, list)):
                 raise ValueError(f"Controller.roles must be a tuple of {ROLES} per function "

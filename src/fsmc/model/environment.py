@@ -104,9 +104,16 @@ class Environment(Record):
         plant the environment meets). Arrays of different lengths are refused, naming them."""
         if not isinstance(mode, str) or mode not in MODES:
             raise ValueError(f"Environment.mode must be one of {MODES}, got {mode!r}")
-        if isinstance(width, bool) or not isinstance(width, (int, float)) or not (
-                math.isfinite(width) and width > 0):
-            raise ValueError(f"Environment.width must be a positive number, got {width!r}")
+        given = width
+        try:  # a number, a NumPy or JAX scalar (the width is static: a concrete value)
+            real = (not isinstance(width, (bool, np.bool_, str, bytes)) and np.ndim(width) == 0
+                    and np.issubdtype(np.asarray(width).dtype, np.number)
+                    and not np.iscomplexobj(width))
+            width = float(width) if real else None
+        except (TypeError, jax.errors.ConcretizationTypeError):
+            width = None
+        if width is None or not (math.isfinite(width) and width > 0):
+            raise ValueError(f"Environment.width must be a positive number, got {given!r}")
         raw = {k: coerce(v, None, f"Environment.{k}") for k, v in
                (("position", position), ("stiffness", stiffness), ("damping", damping))}
         sizes = {k: v.shape[-1] for k, v in raw.items() if v.ndim}
