@@ -116,3 +116,22 @@ def test_white_noise_rms_of_a_first_order_system():
     model = an.LinearModel.from_matrices([[a]], [[1.0]], [[1.0]], [[0.5]], 1e-3)
     rms = float(an.white_noise_rms(model, ("u[0]",), s)[0])
     np.testing.assert_allclose(rms, s * np.sqrt(1 / (1 - a * a) + 0.25), rtol=1e-12)
+
+
+def test_criteria_of_an_invalid_loop_under_jit_are_nan():
+    """A negative mass or gain traced under jit/vmap (concrete ones are refused before any
+    compile): the model and every criterion are NaN, not a plausible number; a gain margin
+    once read an absent crossover as an infinite margin."""
+    from fsmc.analysis import criteria
+
+    plant, gains = fsmc.paper_plant(), fsmc.paper_gains()
+    masses = jnp.stack([jnp.asarray(plant.mass), -jnp.asarray(plant.mass)])
+    lin = jax.vmap(lambda m: an.linearize(plant.replace(mass=m), gains))(masses)
+    assert np.all(np.isfinite(np.asarray(lin.A[0]))) and np.all(np.isnan(np.asarray(lin.A[1])))
+    cs = jnp.stack([jnp.asarray(gains.C), -jnp.asarray(gains.C)])
+    for name in ("gain_margin", "delay_margin_samples"):
+        fn = getattr(criteria, name)
+        by_mass = np.asarray(jax.jit(jax.vmap(lambda m: fn(plant.replace(mass=m), gains)))(masses))
+        by_gain = np.asarray(jax.jit(jax.vmap(lambda c: fn(plant, gains.replace(C=c))))(cs))
+        for v in (by_mass, by_gain):
+            assert np.isfinite(v[0]) and np.isnan(v[1]), (name, v)

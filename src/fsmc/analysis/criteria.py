@@ -20,6 +20,9 @@ each quantity is defined and computed, and its accuracy.
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 
 from fsmc.analysis import robustness
@@ -32,12 +35,35 @@ from fsmc.model.controller import Controller
 GAIN_MARGIN_KINDS = ("increase", "decrease", "nearest")
 
 
+def _flagged(fn):
+    """``fn`` returning NaN where the plant or the gains break their rules (a value traced
+    under jit, vmap or grad; concrete ones are refused before anything compiles): a margin of
+    an invalid loop is not a plausible number (an absent crossover would read as an infinite
+    margin)."""
+    import inspect
+
+    signature = inspect.signature(fn)
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        from fsmc.rollout.step import _violations
+
+        value = fn(*args, **kwargs)
+        given = signature.bind(*args, **kwargs).arguments
+        flags = _violations(given["plant"]) + _violations(given["gains"])
+        bad = functools.reduce(jnp.logical_or, [jnp.any(b) for b in flags], jnp.bool_(False))
+        return jax.tree_util.tree_map(lambda v: jnp.where(bad, jnp.nan, v), value)
+
+    return wrapped
+
+
 def _report(plant, gains, controller, scenario, freqs, environment=None):
     model = linearize(plant, gains, controller, scenario, environment)
     # without freqs, the call of `loop_report(model)`: one compiled program for both
     return loop_report(model) if freqs is None else loop_report(model, freqs)
 
 
+@_flagged
 def peak_sensitivity(plant, gains, controller: Controller = Controller(), scenario=None, *,
                      environment=None,
                      per_coordinate: bool = False, freqs=None):
@@ -47,6 +73,7 @@ def peak_sensitivity(plant, gains, controller: Controller = Controller(), scenar
     return ms if per_coordinate else jnp.max(ms)
 
 
+@_flagged
 def gain_margin(plant, gains, controller: Controller = Controller(), scenario=None, *,
                 environment=None,
                 kind: str = "increase", per_coordinate: bool = False, freqs=None):
@@ -69,6 +96,7 @@ def gain_margin(plant, gains, controller: Controller = Controller(), scenario=No
     return jnp.min(value)
 
 
+@_flagged
 def phase_margin(plant, gains, controller: Controller = Controller(), scenario=None, *,
                  environment=None,
                  per_coordinate: bool = False, freqs=None):
@@ -77,6 +105,7 @@ def phase_margin(plant, gains, controller: Controller = Controller(), scenario=N
     return pm if per_coordinate else jnp.min(pm)
 
 
+@_flagged
 def bandwidth(plant, gains, controller: Controller = Controller(), scenario=None, *,
               environment=None,
               per_coordinate: bool = False, freqs=None):
@@ -86,6 +115,7 @@ def bandwidth(plant, gains, controller: Controller = Controller(), scenario=None
     return bw if per_coordinate else jnp.min(bw)
 
 
+@_flagged
 def max_pole_real(plant, gains, controller: Controller = Controller(), scenario=None, *,
                   environment=None,
                   temperature: float = 0.0):
@@ -98,6 +128,7 @@ def max_pole_real(plant, gains, controller: Controller = Controller(), scenario=
                              temperature)
 
 
+@_flagged
 def disk_margin(plant, gains, controller: Controller = Controller(), scenario=None, *,
                 environment=None,
                 multiloop: bool = True, skew: float = 0.0, freqs=None):
@@ -111,6 +142,7 @@ def disk_margin(plant, gains, controller: Controller = Controller(), scenario=No
     return dm.multiloop if multiloop else jnp.min(dm.loop_at_a_time)
 
 
+@_flagged
 def loop_disk_margin(plant, gains, controller: Controller = Controller(), scenario=None, *,
                      environment=None,
                      skew: float = 0.0, freqs=None):
@@ -120,6 +152,7 @@ def loop_disk_margin(plant, gains, controller: Controller = Controller(), scenar
                        freqs=freqs, environment=environment)
 
 
+@_flagged
 def delay_margin_samples(plant, gains, controller: Controller = Controller(), scenario=None, *,
                          environment=None,
                          freqs=None):
@@ -129,6 +162,7 @@ def delay_margin_samples(plant, gains, controller: Controller = Controller(), sc
     return robustness.delay_margin(model, freqs).samples
 
 
+@_flagged
 def delay_margin(plant, gains, controller: Controller = Controller(), scenario=None, *,
                  environment=None,
                  freqs=None):
@@ -137,6 +171,7 @@ def delay_margin(plant, gains, controller: Controller = Controller(), scenario=N
     return robustness.delay_margin(model, freqs).seconds
 
 
+@_flagged
 def hybrid_deviation(plant, gains, controller: Controller = Controller(), scenario=None, *,
                      environment=None, band=(0.1, 10.0), scale: float = 10.0, points: int = 32,
                      master=0, slave=1):

@@ -542,6 +542,11 @@ def _linearize(plant, gains, dt, environment, at, controller, n_sub, reduce, mov
     # parameters. One copy of the step in the compiled program.
     init = (x0, jnp.zeros((n, n + m), dtype), jnp.zeros((len(names_out), n + m), dtype))
     _, Ax, yx = jax.lax.fori_loop(0, NEWTON_STEPS + 1, newton, init)
+    # A bad plant, gain or environment value under a transformation (concrete ones are
+    # refused before this): the model is NaN, so every pole, response and margin of it is
+    # flagged rather than a plausible number (the simulator's `invalid`)
+    bad = jnp.any(p.invalid)
+    Ax, yx = jnp.where(bad, jnp.nan, Ax), jnp.where(bad, jnp.nan, yx)
     A, B = Ax[:, :n], Ax[:, n:]
     C, D = yx[:, :n], yx[:, n:]
     return LinearModel(A, B, C, D, jnp.asarray(dt, dtype), names_in, names_out, states,
