@@ -167,6 +167,11 @@ def test_create_defaults_the_nominal_mass_to_the_moving_mass():
 
 
 def test_real_axis_errors_name_the_field():
+    # a compliance field of the wrong length is named (not the load mass filled in beside it)
+    with pytest.raises(ValueError, match=r"Plant.coupling_damping has shape \(4,\).*n = 3"):
+        fsmc.paper_plant().replace(coupling_damping=[1.0, 1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match=r"Plant.coupling_stiffness has shape \(3,\).*n = 2"):
+        fsmc.Plant.create(mass=[1.0, 2.0], force_limit=1.0, coupling_stiffness=[1e4] * 3)
     with pytest.raises(ValueError, match="coupling_stiffness must be positive"):
         fsmc.simulate(fsmc.Plant.create(mass=[1.0], force_limit=10.0, load_mass=0.5),
                       fsmc.Gains.create(1), fsmc.Scenario.from_arrays(

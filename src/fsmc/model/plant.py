@@ -60,6 +60,10 @@ def _with_dynamics(dyn, values: dict, n: int | None):
     specs = AxisDynamics.specs()
     for k, v in values.items():
         cur[k] = None if v is None else coerce(v, specs[k].shape, f"Plant.{k}", n)
+        if cur[k] is not None and n is not None and specs[k].per_axis and jnp.ndim(cur[k]) \
+                and jnp.shape(cur[k])[-1] != n:  # named here: the zeros filled in below
+            raise ValueError(f"Plant.{k} has shape {tuple(jnp.shape(cur[k]))} but the plant has "
+                             f"n = {n} axes; give a number or ({n},) values")
     if "load_mass" in values and values["load_mass"] is None:  # no load side: no coupling
         cur.update(dict.fromkeys(COMPLIANCE_FIELDS))
     present = [k for k in COMPLIANCE_FIELDS if cur[k] is not None]
