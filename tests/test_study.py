@@ -160,3 +160,18 @@ def test_every_shipped_and_benchmark_study_builds_its_run():
         head = path.read_text().split("\n[", 1)[0]
         if path.parent == BENCH_DIR and "fsmc bench" in head:
             assert f"--studies {path.stem} " in head, path.name
+
+
+@pytest.mark.parametrize("command", ["tune", "sweep", "reproduce", "identify", "analyze",
+                                     "export", "bench"])
+def test_an_empty_output_folder_is_refused(command, tmp_path, capsys, monkeypatch):
+    """`--out ""` is refused by argparse (it wrote into the current folder), before anything
+    runs and without touching the current folder."""
+    from fsmc.app import cli
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        cli.main([command, "--out", ""])
+    assert e.value.code == 2
+    assert "--out: must be a folder path, got ''" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []

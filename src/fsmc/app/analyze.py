@@ -23,6 +23,8 @@ Example:
 
 from __future__ import annotations
 
+from fsmc.app.args import out_dir
+
 import json
 import math
 import platform
@@ -276,7 +278,7 @@ def add_parser(subparsers) -> None:
                    help="JSON file with a 'gains' mapping {field: [n values]}, or a tune job's "
                    "result.json (its paper, random_search and tuned sets); default: the paper "
                    "gains and C 400, D 600, g 2200 and 2000")
-    p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
+    p.add_argument("--out", type=out_dir, default=DEFAULT_OUT, metavar="DIR",
                    help="output folder (default: %(default)s)")
     p.add_argument("--plant", choices=("exact", "paper", "study"), default=None,
                    help="'exact': the controller's own model (mass = nominal, no friction or "

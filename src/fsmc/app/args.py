@@ -46,3 +46,11 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
     return value
+
+
+def out_dir(text: str) -> str:
+    """An output folder: a non-empty path (an empty one would write into the current folder)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"must be a folder path, got {text!r} (an empty path "
+                                         "would write into the current folder)")
+    return text

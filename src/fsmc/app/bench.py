@@ -27,6 +27,8 @@ Example:
 
 from __future__ import annotations
 
+from fsmc.app.args import out_dir
+
 import json
 import os
 import time
@@ -435,7 +437,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--quick", action="store_true",
                    help="small sizes (about a minute), same code paths")
-    p.add_argument("--out", default=None, metavar="DIR",
+    p.add_argument("--out", type=out_dir, default=None, metavar="DIR",
                    help="also write bench.json and throughput.png to DIR (with --tuners: "
                    "tuners.json, tuners.md, tuners_convergence.png)")
     t = p.add_argument_group("the tuner benchmark (fsmc.app.tuner_bench)")

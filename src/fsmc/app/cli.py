@@ -17,7 +17,7 @@ import argparse
 import sys
 
 
-from fsmc.app.args import non_negative_int, positive_float, positive_int, seed_int  # noqa: E402,F401
+from fsmc.app.args import non_negative_int, positive_float, positive_int, seed_int, out_dir  # noqa: E402,F401
 from fsmc.devices import usable_cores, use_all_cpu_cores  # noqa: E402,F401  (the CLI's)
 
 
@@ -31,7 +31,7 @@ def _add_reproduce(subparsers) -> None:
     p.add_argument("study", nargs="?", default=None, metavar="STUDY.toml",
                    help="a study whose system replaces the paper's (plant, start gains, "
                         "scenario, controller options, environment)")
-    p.add_argument("--out", default="results/paper", metavar="DIR",
+    p.add_argument("--out", type=out_dir, default="results/paper", metavar="DIR",
                    help="output folder (default: %(default)s)")
     p.add_argument("--horizon", type=positive_float, default=None, metavar="SECONDS",
                    help="simulated time per run (default: the study's, or 10 s)")
@@ -90,7 +90,7 @@ def _add_tune(subparsers) -> None:
     p.add_argument("--pareto", action="store_true",
                    help="also tune the front of the error (the study objective's: the RMS error, "
                    "or a bilateral study's force error) against RMS force (pareto.json, pareto.png)")
-    p.add_argument("--out", default=None, metavar="DIR",
+    p.add_argument("--out", type=out_dir, default=None, metavar="DIR",
                    help="output folder (default: results/tune/<study name>)")
     p.add_argument("--steps", type=non_negative_int, default=None, metavar="N",
                    help="at most N gradient steps (overrides the study)")
@@ -158,7 +158,7 @@ def _add_identify(subparsers) -> None:
     p.add_argument("data", nargs="?", default=None, metavar="DATA",
                    help="the record (default: the example shipped with fsmc, a stage that is "
                         "not the paper plant)")
-    p.add_argument("--out", default="results/identify", metavar="DIR",
+    p.add_argument("--out", type=out_dir, default="results/identify", metavar="DIR",
                    help="output folder (default: %(default)s)")
     p.add_argument("--start", default=None, metavar="STUDY",
                    help="a study whose plant (and axis names) start the fit (default: the "

@@ -8,6 +8,8 @@ through it (`fsmc.export.verify`), printing the force error, the code size and t
 
 from __future__ import annotations
 
+from fsmc.app.args import out_dir
+
 import json
 import sys
 from pathlib import Path
@@ -28,7 +30,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--gains", default=None, metavar="FILE",
                    help="gains to export (a gains JSON or TOML, a saved result, a result.json); "
                    "default: a result's tuned gains, a study's start gains")
-    p.add_argument("--out", default=None, metavar="DIR",
+    p.add_argument("--out", type=out_dir, default=None, metavar="DIR",
                    help=f"output folder (default: {DEFAULT_OUT}/<name>)")
     p.add_argument("--float", dest="float32", action="store_true",
                    help="float arithmetic (targets without double); default double")

@@ -170,7 +170,7 @@ def _run(grid, out, plant, gains0, scenario, controller, environment, keys, seed
 
 def add_parser(subparsers) -> None:
     """Register ``fsmc sweep [STUDY]``."""
-    from fsmc.app.args import positive_float, positive_int
+    from fsmc.app.args import positive_float, positive_int, out_dir
 
     p = subparsers.add_parser(
         "sweep", help="sweep gains over a grid (any study's system): heatmaps and raw numbers",
@@ -182,7 +182,7 @@ def add_parser(subparsers) -> None:
                         "to use (default: the paper's, 10 s)")
     p.add_argument("--grid", action="append", default=None, metavar="NAME=LO:HI:N",
                    help="a log-spaced axis, repeatable (default: C=3:300:12 D=5:500:12)")
-    p.add_argument("--out", default="results/sweep", metavar="DIR",
+    p.add_argument("--out", type=out_dir, default="results/sweep", metavar="DIR",
                    help="output folder (default: %(default)s)")
     p.add_argument("--horizon", type=positive_float, default=None, metavar="SECONDS",
                    help="simulated time per run (default: the study's, or 10 s)")
