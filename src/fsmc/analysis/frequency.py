@@ -106,15 +106,48 @@ def response_at(A, B, C, D, dt, f):
     return C @ x + D
 
 
-@batched("inputs", "outputs")
 def frequency_response(model: LinearModel, freqs, inputs=None, outputs=None) -> jax.Array:
-    """The transfer matrices at ``freqs`` [Hz]: complex (..., n_f, n_outputs, n_inputs).
+    """The transfer matrices at ``freqs`` [Hz] (finite, in [0, Nyquist]): complex (..., n_f,
+    n_outputs, n_inputs).
 
     ``inputs``/``outputs``: names (default all, in the model's order).
     """
+    check_freqs(freqs, model.dt)
+    return _frequency_response(model, freqs, inputs=inputs, outputs=outputs)
+
+
+@batched("inputs", "outputs")
+def _frequency_response(model: LinearModel, freqs, inputs=None, outputs=None) -> jax.Array:
     m = model.select(inputs, outputs) if (inputs is not None or outputs is not None) else model
     f = jnp.atleast_1d(jnp.asarray(freqs, dtype=m.A.dtype))
     return jax.vmap(lambda fi: response_at(m.A, m.B, m.C, m.D, m.dt, fi))(f)
+
+
+def check_freqs(freqs, dt, who: str = "freqs") -> None:
+    """`ValueError` naming the value unless ``freqs`` [Hz] is a number or a 1-D array of
+    finite frequencies in [0, Nyquist] of the sample time ``dt`` (a sampled loop's response
+    above Nyquist is an alias of one below it, and below 0 the conjugate). Traced values are
+    not checked."""
+    if isinstance(freqs, jax.core.Tracer):
+        return
+    try:
+        f = np.asarray(freqs)
+        ok = f.dtype.kind in "iuf" and f.ndim <= 1
+    except Exception:  # noqa: BLE001 - not array-like at all
+        ok = False
+    if not ok:
+        raise ValueError(f"{who} must be a frequency or a 1-D array of frequencies [Hz], got "
+                         f"{freqs!r}")
+    f = f.astype(float)
+    if not np.all(np.isfinite(f)) or np.any(f < 0):
+        bad = f[~(np.isfinite(f) & (f >= 0))][0]
+        raise ValueError(f"{who} must be finite and >= 0 [Hz], got {bad!r}")
+    if isinstance(dt, jax.core.Tracer):
+        return
+    nyquist = 0.5 / float(np.max(np.asarray(dt)))
+    if f.size and np.max(f) > nyquist * (1 + 1e-6):
+        raise ValueError(f"{who} must be at most the Nyquist frequency {nyquist:g} Hz of the "
+                         f"sample time {float(np.max(np.asarray(dt))):g} s, got {float(np.max(f))!r}")
 
 
 def transfer(model: LinearModel, freqs, output: str, input: str) -> jax.Array:

@@ -101,6 +101,10 @@ def transparency(lin: LinearModel, freqs, *, tol: float = 0.1, scale: float = 10
     for name, v in (("tol", tol), ("scale", scale)):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v > 0):
             raise ValueError(f"transparency {name} must be a positive number, got {v!r}")
+    if band_limit is not None and (isinstance(band_limit, bool) or not isinstance(
+            band_limit, (int, float, np.number)) or not (np.isfinite(band_limit) and band_limit > 0)):
+        raise ValueError(f"transparency band_limit must be a positive frequency [Hz] or None, "
+                         f"got {band_limit!r}")
     H = np.asarray(hybrid_matrix(lin, f, master=master, slave=slave))
     if H.ndim != 3:
         raise ValueError("transparency takes one model, not a batch; map over the batch")
