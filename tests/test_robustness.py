@@ -328,3 +328,13 @@ def test_output_margins_need_the_sensor():
         an.disk_margins(lin, opening="output")
     with pytest.raises(ValueError, match=r"opening must be one of \('input', 'output'\)"):
         an.disk_margins(lin, opening="sensor")
+
+
+def test_robustness_tools_refuse_what_is_not_a_model_or_a_skew():
+    lin = model("unequal-legs")
+    for fn in (an.delay_margin, an.disk_margins, an.sigma_peaks):
+        with pytest.raises(ValueError, match="needs a linearised loop.*got NoneType"):
+            fn(None)
+    for skew in ("a", True, [0.0, 0.5], float("nan")):
+        with pytest.raises(ValueError, match="skew must be a finite number"):
+            an.disk_margins(lin, skew=skew)

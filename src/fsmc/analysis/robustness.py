@@ -74,8 +74,15 @@ MU_NEWTON_STEPS = 24
 OPENINGS = {"input": ("f_in", "force"), "output": ("noise", "sensed")}
 
 
+def _check_model(model, who: str) -> None:
+    if not isinstance(model, LinearModel):
+        raise ValueError(f"{who} needs a linearised loop (a fsmc.analysis.LinearModel from "
+                         f"fsmc.linearize), got {type(model).__name__}")
+
+
 def check_opening(model: LinearModel, opening: str, who: str) -> None:
     """`ValueError` naming what is missing for the loop broken at ``opening``."""
+    _check_model(model, who)
     if opening not in OPENINGS:
         raise ValueError(f"{who}: opening must be one of {tuple(OPENINGS)}, got {opening!r}")
     ins, outs = OPENINGS[opening]
@@ -347,6 +354,8 @@ def disk_margins(model: LinearModel, skew: float = 0.0, freqs=None, *,
         >>> dm.loop_at_a_time, dm.multiloop, dm.multiloop_phase_deg
     """
     check_opening(model, opening, "disk_margins")
+    if isinstance(skew, (bool, str, bytes)) or np.ndim(skew) != 0:
+        raise ValueError(f"disk_margins: skew must be a finite number, got {skew!r}")
     skew = float(skew)
     if not np.isfinite(skew):
         raise ValueError(f"disk_margins: skew must be a finite number, got {skew!r}")
@@ -431,6 +440,7 @@ def delay_margin(model: LinearModel, freqs=None) -> DelayMargin:
     Example:
         >>> fsmc.analysis.delay_margin(fsmc.linearize(plant, gains, controller=ctrl)).samples
     """
+    _check_model(model, "delay_margin")
     if not model.names("f_in"):
         raise ValueError("delay_margin needs a linearised loop with the plant-input channels "
                          "f_in (a model from fsmc.linearize)")
