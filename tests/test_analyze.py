@@ -71,3 +71,17 @@ def test_command_line_registers_analyze(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         cli.main(["analyze", "--gains", str(bad), "--out", str(tmp_path)])
     assert exc.value.code == 2 and "cannot read a JSON file" in capsys.readouterr().err
+
+
+def test_a_bad_gain_value_is_refused_before_the_output_folder(tmp_path, capsys):
+    """`fsmc analyze --gains FILE` checks every value of every set (not only names and sizes)
+    before it creates the output folder."""
+    from fsmc.app import cli
+
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps({"gains": {"C": [-1.0, 30.0, 30.0]}}))
+    with pytest.raises(SystemExit) as e:
+        cli.main(["analyze", "--gains", str(path), "--out", str(tmp_path / "out"), "--no-progress"])
+    assert e.value.code == 2
+    assert "Gains.C must be positive" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -338,6 +338,13 @@ def _run(args) -> int:
         sets = load_gains(args.gains, n) if args.gains else None
         if sets is None and st is not None:
             sets = {f"start gains of {Path(args.study).stem}": st.gains0()}
+        from fsmc.rollout.validate import check_gains
+
+        for label, g in (sets or {}).items():  # every value, before the output folder exists
+            try:
+                check_gains(g, n=n)
+            except ValueError as err:
+                raise ValueError(f"gain set {label!r}: {err}") from None
     except ValueError as err:
         args.parser.error(str(err))
     fm, coords, axes = study_system(st)
