@@ -379,3 +379,22 @@ def test_a_nonlinear_map_of_another_size_is_refused_naming_both(phi, shape):
         fsmc.simulate(plant, fsmc.Gains.create(2), sc, controller=ctrl)
     with pytest.raises(ValueError, match="n = 2"):
         fsmc.evaluate(plant, fsmc.Gains.create(2), sc, controller=ctrl)
+
+
+def test_a_map_singular_at_the_runs_precision_is_refused():
+    """[[1, 1], [1, 1 + 1e-12]] has rank 2 in float64 but rounds to a singular matrix in
+    float32: refused there, naming its condition number, and run in float64."""
+    import jax
+
+    plant = fsmc.Plant.create(mass=[1.0, 2.0], force_limit=10.0)
+    z = np.zeros((5, 2))
+    ctrl = fsmc.Controller(function_map=fsmc.FunctionMap.linear([[1.0, 1.0], [1.0, 1.0 + 1e-12]]))
+    with jax.enable_x64(False):
+        sc = fsmc.Scenario.from_arrays(1e-4, z, z, z, z)
+        with pytest.raises(ValueError, match="condition number 4e\\+12 is too large for float32"):
+            fsmc.simulate(plant, fsmc.Gains.create(2), sc, controller=ctrl)
+    sc = fsmc.Scenario.from_arrays(1e-4, z, z, z, z)
+    assert fsmc.simulate(plant, fsmc.Gains.create(2), sc, controller=ctrl).q.shape == (5, 2)
+    for name in fsmc.machines.names():  # the shipped maps pass in float32
+        with jax.enable_x64(False):
+            fsmc.machines.get(name).controller().function_map.check_precision()

@@ -309,6 +309,22 @@ class FunctionMap:
         n = len(u)
         return solve_rows(tuple(tuple(j[..., r, c] for c in range(n)) for r in range(n)), u)
 
+    def check_precision(self) -> None:
+        """`ValueError` if a linear map is too ill-conditioned for the run's precision
+        (float32 unless jax_enable_x64): its rank is checked in float64 when it is made, but
+        a matrix of condition number near 1 / eps rounds to a singular one in float32, and
+        the run would look normal with the forces stuck at their limits."""
+        if self.matrix is None:
+            return
+        dtype = jnp.result_type(float)
+        cond = float(np.linalg.cond(np.asarray(self.matrix, dtype=float)))
+        limit = 0.1 / float(jnp.finfo(dtype).eps)
+        if not cond < limit:
+            raise ValueError(f"the function map's condition number {cond:.3g} is too large for "
+                             f"{jnp.dtype(dtype).name} (at most {limit:.3g}): the map is singular "
+                             "at this precision; enable float64 (jax.config.update("
+                             "\"jax_enable_x64\", True)) or give a better conditioned map")
+
     def check_rank_at(self, q) -> None:
         """Raise `ValueError` if J(q) is rank-deficient (used for nonlinear maps)."""
         if not self.is_linear:

@@ -353,6 +353,7 @@ def check_inputs(plant, gains, scenario, controller, environment=None, key=None,
     check_scenario(scenario, n)
     check_environment(environment, n)
     controller.function_map.check_size(n)
+    controller.function_map.check_precision()
     check_roles(controller, gains, n)
     check_key(key)
     warn_stiff_friction(plant, scenario, stacklevel=4)
