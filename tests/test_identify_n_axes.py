@@ -235,3 +235,15 @@ def test_figures_have_one_labelled_row_per_axis():
     assert len(fig.axes) == 1 and fig.axes[0].get_ylabel() == "axis 1 [nm]"
     with pytest.raises(ValueError, match="names has 2 entries"):
         identify_plots.fit(t, q, q, names=("a", "b"))
+
+
+@pytest.mark.parametrize("argv, match", [(["--params", "foo"], "params must name distinct"),
+                                         (["--holdout", "1.5"], "holdout must be in"),
+                                         (["--holdout", "nan"], "holdout must be in")])
+def test_identify_settings_are_refused_before_the_output_folder(argv, match, tmp_path, capsys):
+    from fsmc.app import cli
+
+    with pytest.raises(SystemExit) as e:
+        cli.main(["identify", *argv, "--out", str(tmp_path / "out"), "--no-progress"])
+    assert e.value.code == 2 and match in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -51,6 +51,9 @@ def run_identification(data_path, out_dir, *, plant0=None, params=PARAMS, holdou
         from fsmc.viz.identify_plots import axis_names
 
         names = axis_names(n, names)  # checked before any work
+    from fsmc.identification.identify import check_settings
+
+    check_settings(default_start(n) if plant0 is None else plant0, params, holdout)  # before the folder
     with OutputDir(out_dir, FILES) as out:
         t0 = time.perf_counter()
         with jax.enable_x64(True):  # float64 throughout: the fit resolves nanometres

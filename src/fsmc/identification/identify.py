@@ -373,6 +373,34 @@ def _signal(data: dict, name: str, N: int, n: int, columns: str) -> np.ndarray:
     return a
 
 
+def check_settings(plant0: Plant, params, holdout, *, sensor_location: str = "motor",
+                   mode: str = MODES[0]) -> tuple:
+    """The checks of `identify`'s settings (``params`` against the fields ``plant0`` can fit,
+    ``holdout``, ``sensor_location``, ``mode``), before any work: ``fsmc identify`` runs them
+    before it creates its output folder. Returns ``params`` as a tuple."""
+    check_plant(plant0)
+    params = tuple(params)
+    allowed = PARAMS + tuple(p for p in REAL_PARAMS if plant0.dynamics is not None
+                             and getattr(plant0.dynamics, p, None) is not None)
+    if not params or any(p not in allowed for p in params) or len(set(params)) != len(params):
+        extra = "" if allowed != PARAMS else (
+            f" (the real-axis terms {REAL_PARAMS} can be fitted where plant0 has them: "
+            "plant0.replace(load_mass=..., coupling_stiffness=..., actuator_bandwidth=...))")
+        raise ValueError(f"params must name distinct fields of {allowed}, got {params!r}{extra}")
+    if sensor_location not in ("motor", "load"):
+        raise ValueError(f"sensor_location must be 'motor' or 'load', got {sensor_location!r}")
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if isinstance(holdout, bool) or not (isinstance(holdout, (int, float)) and 0.0 <= holdout < 0.9):
+        raise ValueError(f"holdout must be in [0, 0.9), got {holdout!r}")
+    for p in params:
+        v = np.asarray(getattr(plant0, p))
+        if p not in LINEAR and np.any(v <= 0):
+            raise ValueError(f"plant0.{p} = {v.tolist()} must be positive to be fitted "
+                             "(log parameterisation); start from a rough positive guess")
+    return params
+
+
 def identify(plant0: Plant, data: dict, params: Sequence[str] = PARAMS, *,
              mode: str = "open_loop", gains: Gains | None = None,
              controller: Controller | None = None, holdout: float = 0.25,
@@ -395,28 +423,10 @@ def identify(plant0: Plant, data: dict, params: Sequence[str] = PARAMS, *,
     each open-loop segment's start state includes the load side and the lag's force. The
     record needs excitation around the resonance and the lag (a multisine or a chirp).
     """
-    params = tuple(params)
-    allowed = PARAMS + tuple(p for p in REAL_PARAMS if plant0.dynamics is not None
-                             and getattr(plant0.dynamics, p, None) is not None)
-    if not params or any(p not in allowed for p in params) or len(set(params)) != len(params):
-        extra = "" if allowed != PARAMS else (
-            f" (the real-axis terms {REAL_PARAMS} can be fitted where plant0 has them: "
-            "plant0.replace(load_mass=..., coupling_stiffness=..., actuator_bandwidth=...))")
-        raise ValueError(f"params must name distinct fields of {allowed}, got {params!r}{extra}")
-    if sensor_location not in ("motor", "load"):
-        raise ValueError(f"sensor_location must be 'motor' or 'load', got {sensor_location!r}")
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    params = check_settings(plant0, params, holdout, sensor_location=sensor_location, mode=mode)
     if not isinstance(data, dict) or "q_meas" not in data or "dt" not in data:
         raise ValueError("data must be a record with dt and q_meas (fsmc.identification.records.read_record)")
-    if not (isinstance(holdout, (int, float)) and 0.0 <= holdout < 0.9):
-        raise ValueError(f"holdout must be in [0, 0.9), got {holdout!r}")
     n_axes = check_plant(plant0)
-    for p in params:
-        v = np.asarray(getattr(plant0, p))
-        if p not in LINEAR and np.any(v <= 0):
-            raise ValueError(f"plant0.{p} = {v.tolist()} must be positive to be fitted "
-                             "(log parameterisation); start from a rough positive guess")
     dt = float(data["dt"])
     q_meas = np.asarray(data["q_meas"], float)
     if q_meas.ndim != 2:
