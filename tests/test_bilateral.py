@@ -451,7 +451,8 @@ def test_a_traced_hand_path_gets_the_central_difference_velocity():
         x = np.random.default_rng(n).normal(size=n)
         ref = (np.gradient(x, 1e-4, edge_order=2) if n >= 3 else
                np.gradient(x, 1e-4) if n == 2 else np.zeros(1))
-        got = np.asarray(jax.jit(_central_differences)(jnp.asarray(x), 1e-4))
+        np.testing.assert_array_equal(_central_differences(x, 1e-4, np), ref)  # the host path
+        got = np.asarray(jax.jit(lambda v: _central_differences(v, 1e-4, jnp))(jnp.asarray(x)))
         np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.max(np.abs(ref)))
     pair = fsmc.machines.get("bilateral")
     sc = bilateral.push(horizon=0.08)

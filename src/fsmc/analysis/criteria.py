@@ -21,6 +21,7 @@ each quantity is defined and computed, and its accuracy.
 from __future__ import annotations
 
 import functools
+import inspect
 
 import jax
 import jax.numpy as jnp
@@ -40,8 +41,6 @@ def _flagged(fn):
     under jit, vmap or grad; concrete ones are refused before anything compiles): a margin of
     an invalid loop is not a plausible number (an absent crossover would read as an infinite
     margin)."""
-    import inspect
-
     signature = inspect.signature(fn)
 
     @functools.wraps(fn)

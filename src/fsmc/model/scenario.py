@@ -168,14 +168,11 @@ class Scenario(Record):
         if jnp.ndim(path) != 1 or jnp.shape(path)[0] != n_steps:
             raise ValueError(f"Scenario.hand_path must have shape ({n_steps},) (one value per "
                              f"sample), got {tuple(jnp.shape(path))}")
-        if hand_velocity is None and isinstance(path, jax.core.Tracer) or \
-                isinstance(self.dt, jax.core.Tracer) and hand_velocity is None:
-            hand_velocity = _central_differences(path, self.dt)  # the same formula, traced
-        elif hand_velocity is None:
-            x = np.asarray(path, dtype=float)
-            dt = float(self.dt)
-            vel = (np.gradient(x, dt, edge_order=2) if n_steps >= 3 else
-                   np.gradient(x, dt) if n_steps == 2 else np.zeros_like(x))
+        if hand_velocity is None:
+            if isinstance(path, jax.core.Tracer) or isinstance(self.dt, jax.core.Tracer):
+                vel = _central_differences(path, self.dt, jnp)
+            else:  # on the host in float64, as numpy.gradient
+                vel = _central_differences(np.asarray(path, dtype=float), float(self.dt), np)
             hand_velocity = jnp.asarray(vel, dtype=jnp.result_type(float))
         vel = coerce(hand_velocity, None, "Scenario.hand_velocity")
         if jnp.shape(vel) != jnp.shape(path):
@@ -331,16 +328,17 @@ def function_disturbance(plant, d_phi, function_map: FunctionMap = PAPER_MAP, *,
     return (d_phi @ inv.T) * m
 
 
-def _central_differences(x, dt):
-    """`numpy.gradient(x, dt, edge_order=2)` (one-sided second order at the ends; first order
-    for two samples, zero for one) in JAX, for a traced path."""
+def _central_differences(x, dt, xp):
+    """``numpy.gradient(x, dt, edge_order=2)`` with the array module ``xp`` (NumPy, or
+    jax.numpy for a traced path), in NumPy's own order of operations: central differences
+    inside, one-sided second order at the ends; first order for two samples, zero for one."""
     n = x.shape[0]
     if n == 1:
-        return jnp.zeros_like(x)
+        return xp.zeros_like(x)
     if n == 2:
         d = (x[1] - x[0]) / dt
-        return jnp.stack([d, d])
-    inner = (x[2:] - x[:-2]) / (2 * dt)
-    first = (-3 * x[0] + 4 * x[1] - x[2]) / (2 * dt)
-    last = (3 * x[-1] - 4 * x[-2] + x[-3]) / (2 * dt)
-    return jnp.concatenate([first[None], inner, last[None]])
+        return xp.stack([d, d])
+    inner = (x[2:] - x[:-2]) / (2.0 * dt)
+    first = (-1.5 / dt) * x[0] + (2.0 / dt) * x[1] + (-0.5 / dt) * x[2]
+    last = (0.5 / dt) * x[-3] + (-2.0 / dt) * x[-2] + (1.5 / dt) * x[-1]
+    return xp.concatenate([first[None], inner, last[None]])
