@@ -279,6 +279,10 @@ def test_the_command_names_what_it_cannot_export(tmp_path, capsys):
     assert err.value.code == 2
     assert "ideal_sensor=True" in capsys.readouterr().err
     assert not (tmp_path / "c").exists()
+    with pytest.raises(SystemExit) as err:  # the sanitizers only build the replay of --verify
+        cli.main(["export", "--sanitize", "--out", str(tmp_path / "s")])
+    assert err.value.code == 2 and "give --verify too" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
 
 
 @needs_cc

@@ -82,6 +82,8 @@ def test_bad_study_file_is_rejected(tmp_path):
         study.load(bad)
     with pytest.raises(ValueError, match="does not exist"):
         study.load(tmp_path / "missing.toml")
+    with pytest.raises(ValueError, match="study must be a path .* got int 3"):
+        study.load(3)
 
 
 def test_cli_rejects_bad_study_and_grid_before_running(tmp_path, capsys, monkeypatch):

@@ -233,6 +233,9 @@ def test_one_set_of_defaults():
     (dict(objective=("rms_error", "effort"), weights=(1.0, None)), "weights must be numbers"),
     (dict(holdout_plant=fsmc.Plant.create(mass=[1.0, 1.0], force_limit=1.0)),
      "holdout_plant has n = 2 axes but the plant has n = 3"),
+    # a callable objective is traced on one run before anything compiles
+    (dict(objective=lambda t: t.q), r"must return one real scalar per Trajectory.*\[200, 3\]"),
+    (dict(objective=lambda t: t.no_such_field), "failed on a Trajectory: AttributeError"),
 ])
 def test_bad_tune_options_are_rejected_by_name(kwargs, match):
     g = GAINS.replace(alpha=jnp.zeros(3)) if kwargs.get("params") == ("alpha",) else GAINS

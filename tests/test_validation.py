@@ -95,6 +95,21 @@ def test_bad_controller_options():
 def test_rank_deficient_map_names_its_rank():
     with pytest.raises(ValueError, match=r"rank 2"):
         fsmc.FunctionMap.linear([[1, -1, 0], [1, 0, -1], [0, 1, -1]])
+    with pytest.raises(ValueError, match="not booleans"):
+        fsmc.FunctionMap.linear(np.eye(3, dtype=bool))
+
+
+def test_scenario_builders_refuse_values_that_are_not_signals():
+    from fsmc.machines import bilateral
+
+    with pytest.raises(ValueError, match="frequency must be >= 0"):
+        fsmc.references.sine(0.01, 1e-4, 1e-6, -2.0)
+    with pytest.raises(ValueError, match="push depth must be a finite number, got nan"):
+        bilateral.push(horizon=0.01, depth=float("nan"))
+    with pytest.raises(ValueError, match="push t0 must be a finite number >= 0, got -0.1"):
+        bilateral.push(horizon=0.01, t0=-0.1)
+    with pytest.raises(ValueError, match="exploration amplitude must be a finite number"):
+        bilateral.exploration(horizon=0.01, amplitude=float("inf"))
 
 
 def test_errors_come_before_compilation():

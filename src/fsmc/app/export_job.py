@@ -74,6 +74,8 @@ def run(args) -> int:
     from fsmc.studies import study as fstudy
     from fsmc.tuning.result import load_gains
 
+    if args.sanitize and not args.verify:
+        args.parser.error("--sanitize applies to the replay of --verify; give --verify too")
     # the study is built in the export's precision, so that its numbers are not rounded first
     with jax.enable_x64(not args.float32):
         try:

@@ -37,7 +37,8 @@ from fsmc.model.environment import Environment, Operator
 from fsmc.model.function_map import FunctionMap
 from fsmc.model.gains import Gains
 from fsmc.model.plant import Plant
-from fsmc.model.scenario import Scenario, positive_number, whole_samples
+from fsmc.model.scenario import (Scenario, finite_number, positive_number,
+                                 whole_samples)
 
 MAP = ((1.0, -1.0), (1.0, 1.0))  # differential mode (position), common mode (force)
 ROLES = ("motion", "force")
@@ -109,7 +110,9 @@ def push(horizon: float = 1.0, dt: float = 1e-4, *, depth: float = 2 * WALL_POSI
     holds: against `wall` at `WALL_POSITION` the slave stops at the wall and the hand presses."""
     horizon, dt = positive_number("push horizon", horizon), positive_number("push dt", dt)
     t = np.arange(whole_samples("push horizon", horizon, dt)) * dt
-    x, v = _min_jerk(t, 0.0, float(depth), float(t0), positive_number("push duration", duration))
+    depth = finite_number("push depth", depth)
+    x, v = _min_jerk(t, 0.0, depth, positive_number("push t0", t0, allow_zero=True),
+                     positive_number("push duration", duration))
     return hand_scenario(x, dt, hand_velocity=v, **kw)
 
 
@@ -119,6 +122,7 @@ def exploration(horizon: float = 2.0, dt: float = 1e-4, *, amplitude: float = 0.
     horizon, dt = positive_number("exploration horizon", horizon), positive_number("exploration dt", dt)
     t = np.arange(whole_samples("exploration horizon", horizon, dt)) * dt
     w = 2 * np.pi * positive_number("exploration frequency", frequency)
+    amplitude = finite_number("exploration amplitude", amplitude)
     return hand_scenario(amplitude * np.sin(w * t), dt, hand_velocity=amplitude * w * np.cos(w * t),
                          **kw)
 

@@ -43,6 +43,8 @@ def _real_matrix(matrix) -> np.ndarray:
         raise ValueError(f"FunctionMap matrix must be an (n, n) array of numbers, got {matrix!r}") from None
     if m is None:
         raise ValueError(f"FunctionMap matrix must be real, got complex entries {matrix!r}")
+    if raw.dtype == bool:
+        raise ValueError(f"FunctionMap matrix must hold numbers, not booleans, got {matrix!r}")
     return m
 
 

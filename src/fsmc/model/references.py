@@ -66,8 +66,8 @@ def sine(horizon: float, dt: float, amplitude=2e-6, frequency=1.0, phase=0.0, *,
     (the paper's reference is ``sine(h, dt, 2e-6, 1.0)``)."""
     t = times(horizon, dt)[:, None]
     n = _width(n, amplitude, frequency, phase)
-    a, w, p = (_legs("amplitude", amplitude, n), _legs("frequency", frequency, n),
-               _legs("phase", phase, n))
+    a, w, p = (_legs("amplitude", amplitude, n),
+               _legs("frequency", frequency, n, allow_negative=False), _legs("phase", phase, n))
     s, c = np.sin(w * t + p), np.cos(w * t + p)
     return Reference(a * s, a * w * c, -a * w * w * s)
 

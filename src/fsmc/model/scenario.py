@@ -223,6 +223,13 @@ def positive_number(name: str, v, *, allow_zero: bool = False) -> float:
     return float(v)
 
 
+def finite_number(name: str, v) -> float:
+    """``v`` as a float if it is a finite real number, else a `ValueError` naming ``name``."""
+    if not isinstance(v, numbers.Real) or isinstance(v, (bool, np.bool_)) or not math.isfinite(float(v)):
+        raise ValueError(f"{name} must be a finite number, got {v!r}")
+    return float(v)
+
+
 MAX_SAMPLES = 10**8  # samples a scenario may hold: five (N, 3) signals take 12 GB in float64
 
 

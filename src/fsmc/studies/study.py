@@ -390,6 +390,9 @@ def load(path: str | Path | None = None, **overrides) -> Study:
     ``fsmc/studies/paper.toml``)."""
     if path is None:
         path = DEFAULT_STUDY
+    if not isinstance(path, (str, Path)):
+        raise ValueError(f"study must be a path to a .toml file or the name of a shipped study, "
+                         f"got {type(path).__name__} {path!r}")
     path = shipped(path)
     try:
         st = path.stat()

@@ -34,9 +34,37 @@ class Objective:
     # ((criterion, weight), ...): frequency-domain criteria of the gain set (`CRITERIA`),
     # weighted and added to every member's value by the tuner (`fsmc.tuning.problem`)
     criteria: tuple = ()
+    # the user's ``Trajectory -> scalar`` of a callable objective (None for named metrics)
+    trajectory_fn: Callable | None = None
 
     def __call__(self, *args):
         return self.fn(*args)
+
+    def check(self, plant, gains, scenario, environment, controller) -> None:
+        """Refuse a callable objective that does not give one real number per run, before
+        anything compiles (its shape is traced on one run, `jax.eval_shape`)."""
+        if self.trajectory_fn is None:
+            return
+        from fsmc.rollout.simulation import run_trajectory
+
+        def value():
+            traj = run_trajectory(plant, gains, scenario, jax.random.key(0), environment,
+                                  controller)
+            return self.trajectory_fn(traj)
+
+        try:
+            out = jax.eval_shape(value)
+        except Exception as e:  # the callable itself failed on a Trajectory
+            raise ValueError(f"objective {self.name!r} failed on a Trajectory: "
+                             f"{type(e).__name__}: {e}") from e
+        leaves = jax.tree_util.tree_leaves(out)
+        if (len(leaves) != 1 or not hasattr(leaves[0], "shape") or leaves[0].shape != ()
+                or not (jnp.issubdtype(leaves[0].dtype, jnp.floating)
+                        or jnp.issubdtype(leaves[0].dtype, jnp.integer))):
+            got = (", ".join(f"{getattr(x, 'dtype', type(x).__name__)}{list(getattr(x, 'shape', ()))}"
+                             for x in leaves) or "nothing")
+            raise ValueError(f"objective {self.name!r} must return one real scalar per "
+                             f"Trajectory (its value for that run), got {got}")
 
 
 def _metric_reduce(names: tuple[str, ...], weights: tuple[float, ...]) -> Callable:
@@ -114,7 +142,8 @@ def make_objective(objective, weights=None) -> Objective:
     if callable(objective) and not isinstance(objective, str):
         if weights is not None:
             raise ValueError("weights apply to metric names, not to a callable objective")
-        return Objective(getattr(objective, "__name__", "callable"), _trajectory_objective(objective))
+        return Objective(getattr(objective, "__name__", "callable"), _trajectory_objective(objective),
+                         trajectory_fn=objective)
     def as_weights(values):
         try:
             if isinstance(values, (str, bytes)):

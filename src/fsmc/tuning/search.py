@@ -120,6 +120,7 @@ def setup(plant, gains0, scenario, controller, environment, params, objective, w
                              f"n = {plant.n}: the held-out runs use the same controller and "
                              f"scenario")
     obj = make_objective(objective, weights)
+    obj.check(plant, gains0, scenario, environment, controller)
     from fsmc.tuning import constraints as cons
 
     problem = Problem(plant, space, scenario, controller, environment, obj, parse_risk(risk),
