@@ -135,3 +135,15 @@ def test_criteria_of_an_invalid_loop_under_jit_are_nan():
         by_gain = np.asarray(jax.jit(jax.vmap(lambda c: fn(plant, gains.replace(C=c))))(cs))
         for v in (by_mass, by_gain):
             assert np.isfinite(v[0]) and np.isnan(v[1]), (name, v)
+    # the model-level routines too: a NaN model's margins are NaN, not those of an unstable
+    # loop (0) or of a loop without crossings (inf)
+    dm = an.disk_margins(lin)
+    for name, out in (("loop_report.gm_db", an.loop_report(lin).gm_db),
+                      ("loop_report.ms", an.loop_report(lin).ms),
+                      ("disk_margins.multiloop", dm.multiloop),
+                      ("disk_margins.loop_at_a_time", dm.loop_at_a_time),
+                      ("disk_margins.multiloop_phase_deg", dm.multiloop_phase_deg),
+                      ("delay_margin.samples", an.delay_margin(lin).samples),
+                      ("sigma_peaks.s_peak", an.sigma_peaks(lin).s_peak)):
+        v = np.asarray(out)
+        assert np.all(np.isfinite(v[0])) and np.all(np.isnan(v[1])), (name, v)

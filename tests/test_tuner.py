@@ -255,8 +255,9 @@ def test_constraint_penalty_and_its_gradient_against_central_differences():
                            + max(0.0, (80.0 - crit["phase_margin"]) / 80.0))
     assert v[0] > 0 and v[0] == pytest.approx(want, rel=1e-9)
     h = 1e-6
-    fd = [(P.penalty((u + h * e)[None])[0] - P.penalty((u - h * e)[None])[0]) / (2 * h)
-          for e in np.eye(3)]
+    # the six points in one call of the program that gave the gradient (its values only)
+    vals = P.penalty_and_grad(np.concatenate([u + h * np.eye(3), u - h * np.eye(3)]))[0]
+    fd = (vals[:3] - vals[3:]) / (2 * h)
     np.testing.assert_allclose(g[0], fd, rtol=1e-4, atol=1e-6)
     with pytest.raises(ValueError, match="unknown criterion 'ms'"):
         cons.parse({"ms": 2.0})

@@ -87,6 +87,32 @@ def batched(*static: str):
     return deco
 
 
+def finite_model(model: LinearModel) -> jax.Array:
+    """Whether every entry of a model's matrices (and dt) is finite, per model of a batch (the
+    batch shape): a loop whose inputs break their rules under tracing is linearised to NaN
+    (`fsmc.linearize`), and its margins are then NaN too, not numbers that read as a verdict
+    on the loop. Checked explicitly, not left to NaN propagation: XLA:CPU (jaxlib 0.10.2)
+    drops NaN from min and max reductions over a few thousand elements (README "Known
+    issues"), such as a margin's minimum over a frequency grid.""" 
+    ok = jnp.isfinite(jnp.asarray(model.dt))  # () or the batch shape (...)
+    for a in (model.A, model.B, model.C, model.D):
+        ok = ok & jnp.all(jnp.isfinite(a), axis=(-2, -1))
+    return ok
+
+
+def nan_unless(ok, tree):
+    """``tree`` with every floating leaf NaN where ``ok`` (the batch shape, leading the
+    leaves' shapes) is False; other leaves kept."""
+    ok = jnp.asarray(ok)
+
+    def put(v):
+        v = jnp.asarray(v)
+        if not jnp.issubdtype(v.dtype, jnp.inexact):
+            return v
+        return jnp.where(jnp.reshape(ok, ok.shape + (1,) * (v.ndim - ok.ndim)), v, jnp.nan)
+    return jax.tree_util.tree_map(put, tree)
+
+
 def frequency_grid(dt, n: int = N_GRID, f_min: float = F_MIN) -> jax.Array:
     """``n`` log-spaced frequencies [Hz] from ``f_min`` to just below Nyquist ``1/(2 dt)``."""
     f_max = (1.0 - NYQUIST_GAP) * 0.5 / jnp.asarray(dt)

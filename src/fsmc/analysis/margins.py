@@ -11,7 +11,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from fsmc.analysis.frequency import MAX_CROSSINGS, NEWTON, batched, frequency_grid, response_at
+from fsmc.analysis.frequency import (MAX_CROSSINGS, NEWTON, batched, finite_model, frequency_grid,
+                                     nan_unless, response_at)
 from fsmc.analysis.linear import LinearModel
 
 # --- crossings on a grid, refined -------------------------------------------------------------
@@ -234,7 +235,7 @@ def loop_report(model: LinearModel, freqs=None) -> LoopReport:
     per coordinate (``model.coordinates``).
     ``freqs``: the search grid [Hz] (default `frequency_grid`)."""
     m = model.select(model.names("d_phi"), model.names("u", "output"))
-    return _analyse(m, _grid(model, freqs), open_loop=False)
+    return nan_unless(finite_model(model), _analyse(m, _grid(model, freqs), open_loop=False))
 
 
 @batched("output", "input")
@@ -244,7 +245,7 @@ def siso_report(model: LinearModel, output: str | None = None, input: str | None
     ``L`` (negative feedback; ``S = 1/(1 + L)``), e.g. a textbook loop built with
     `LinearModel.from_matrices`: (..., 1) arrays."""
     m = model.select((input or model.inputs[0],), (output or model.outputs[0],))
-    return _analyse(m, _grid(model, freqs), open_loop=True)
+    return nan_unless(finite_model(model), _analyse(m, _grid(model, freqs), open_loop=True))
 
 
 class Margins(NamedTuple):

@@ -57,7 +57,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fsmc.analysis.frequency import batched, frequency_grid, frequency_response
+from fsmc.analysis.frequency import (batched, finite_model, frequency_grid, frequency_response,
+                                     nan_unless)
 from fsmc.analysis.linear import LinearModel
 
 REFINE = 24  # frequencies at which disk_margins minimises the D-scaling fully
@@ -368,8 +369,11 @@ def disk_margins(model: LinearModel, skew: float = 0.0, freqs=None, *,
     mul = jnp.min(a_multi, axis=-1)
     lg, lp = disk_gain_phase(lat, skew)
     mg, mp = disk_gain_phase(mul, skew)
-    return DiskMargins(lat, mul, lg, lp, mg, mp, f[jnp.argmin(a_loop, axis=-2)],
-                       f[jnp.argmin(a_multi, axis=-1)], a_loop, a_multi, f, stable, skew,
+    # a NaN model (invalid inputs under tracing) has NaN margins, not those of an unstable loop
+    lat, mul, lg, lp, mg, mp, lf, mf, a_loop, a_multi = nan_unless(finite_model(model), (
+        lat, mul, lg, lp, mg, mp, f[jnp.argmin(a_loop, axis=-2)], f[jnp.argmin(a_multi, axis=-1)],
+        a_loop, a_multi))
+    return DiskMargins(lat, mul, lg, lp, mg, mp, lf, mf, a_loop, a_multi, f, stable, skew,
                        opening)
 
 
@@ -393,7 +397,8 @@ def sigma_peaks(model: LinearModel, freqs=None, *, opening: str = "input") -> Si
     t = jnp.broadcast_to(jnp.eye(s.shape[-1], dtype=s.dtype), s.shape) - s
     ss = jnp.linalg.svd(s, compute_uv=False)[..., 0]
     ts = jnp.linalg.svd(t, compute_uv=False)[..., 0]
-    return SigmaPeaks(jnp.max(ss, -1), jnp.max(ts, -1), f[jnp.argmax(ss, -1)], f[jnp.argmax(ts, -1)])
+    return SigmaPeaks(*nan_unless(finite_model(model), (
+        jnp.max(ss, -1), jnp.max(ts, -1), f[jnp.argmax(ss, -1)], f[jnp.argmax(ts, -1)])))
 
 
 class DelayMargin(NamedTuple):
@@ -447,7 +452,7 @@ def delay_margin(model: LinearModel, freqs=None) -> DelayMargin:
     dt = jnp.reshape(model.dt, (-1,))[0]
     f = (frequency_grid(dt, n=8000) if freqs is None
          else jnp.atleast_1d(jnp.asarray(freqs, model.A.dtype)))
-    tau, fc = _delay(model, f)
+    tau, fc = nan_unless(finite_model(model), _delay(model, f))
     return DelayMargin(tau, tau / model.dt, fc)
 
 
