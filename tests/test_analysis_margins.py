@@ -74,6 +74,60 @@ def test_coordinate_loop_margins_equal_python_control_on_the_exported_model(sens
         np.testing.assert_allclose(2 * np.pi * float(r.f_gc[c]), wgc, rtol=1e-7)
 
 
+REAL_AXES = {  # one axis: (plant fields, controller fields)
+    "lag": (dict(actuator_bandwidth=[2 * np.pi * 300.0]), {}),
+    "lag and delay": (dict(actuator_bandwidth=[2 * np.pi * 300.0]), dict(delay=1)),
+    "two-inertia, motor sensor": (dict(load_mass=[1.0], coupling_stiffness=[2e5],
+                                       coupling_damping=[20.0]), {}),
+    "two-inertia, load sensor": (dict(load_mass=[1.0], coupling_stiffness=[2e5],
+                                      coupling_damping=[20.0]), dict(sensor_location="load")),
+}
+
+
+@pytest.mark.parametrize("case", REAL_AXES)
+def test_coordinate_loop_of_a_real_axis_is_its_plant_input_loop(case):
+    """On one axis the coordinate's loop is the plant-input loop that python-control reads
+    from `to_control(opening="input")` (L = (I + H)^-1 - I of the closed loop from f_in to
+    force). The disturbance d_phi acts after an actuator lag (at the load of a two-inertia
+    axis), so u / d_phi left the lag out of the loop: the gain margin read 28.0 dB instead of
+    9.6 dB with a 300 Hz lag. d_in breaks the loop where f_in does."""
+    from scipy.optimize import brentq, minimize_scalar
+
+    plant_kw, ctrl_kw = REAL_AXES[case]
+    plant = fsmc.Plant.create(mass=[1.0], force_limit=500.0, viscous=2.0, **plant_kw)
+    gains = fsmc.Gains.create(1, C=80.0, D=150.0, g=400.0)
+    ctrl = fsmc.Controller(function_map=fsmc.FunctionMap.identity(1), **ctrl_kw)
+    lin = an.linearize(plant, gains, ctrl)
+    L_sys = lin.to_control(opening="input")
+    L = lambda f: complex(L_sys(np.exp(2j * np.pi * f * lin.dt)))  # python-control's response
+    # the crossings on a grid, each refined by brentq (python-control's own polynomial roots
+    # are off by 3e-4 in the gain margin of the two-inertia loop: Im L = 0.02 at its crossing)
+    f = np.geomspace(0.01, 0.5 / float(lin.dt), 20_000)  # to Nyquist, as loop_report's search
+    Lf = np.array([L(x) for x in f])
+
+    def crossings(values, fn):
+        i = np.nonzero(np.sign(values[:-1]) != np.sign(values[1:]))[0]
+        return [brentq(fn, f[k], f[k + 1], xtol=1e-13, rtol=1e-15) for k in i]
+
+    gms = [-20 * np.log10(abs(L(x).real)) for x in crossings(Lf.imag, lambda x: L(x).imag)
+           if L(x).real < 0]
+    pms = [np.degrees(np.angle(L(x))) % 360 - 180
+           for x in crossings(np.abs(Lf) - 1, lambda x: abs(L(x)) - 1)]
+    k = int(np.argmax(np.abs(1 / (1 + Lf))))
+    ms = -minimize_scalar(lambda x: -abs(1 / (1 + L(x))), bounds=(f[max(k - 1, 0)], f[min(k + 1, len(f) - 1)]),
+                          method="bounded", options={"xatol": 1e-12}).fun
+    r = an.loop_report(lin)
+    np.testing.assert_allclose(float(r.gm_db[0]), min(gms, key=abs), rtol=1e-8)
+    np.testing.assert_allclose(float(r.pm[0]), min(pms, key=abs), rtol=1e-8)
+    np.testing.assert_allclose(float(r.ms[0]), ms, rtol=1e-8)
+    # and on a rigid axis without lag d_in is d_phi: the same columns
+    rigid = an.linearize(fsmc.Plant.create(mass=[1.0], force_limit=500.0, viscous=2.0), gains, ctrl)
+    for mat in ("B", "D"):
+        a = np.asarray(getattr(rigid, mat))
+        np.testing.assert_allclose(a[..., rigid.input_index("d_in[phi1]")],
+                                   a[..., rigid.input_index("d_phi[phi1]")], rtol=1e-12, atol=1e-15)
+
+
 def test_peak_sensitivity_and_bandwidth_against_a_dense_grid(sensor_model):
     r = an.loop_report(sensor_model.padded(18))
     f = np.geomspace(1.0, 5000.0, 40_000)  # both lie above 1 Hz; steps of 2e-4

@@ -309,7 +309,7 @@ def transfers(model: LinearModel, freqs) -> dict[str, np.ndarray]:
         cols = [model.input_index(n) for n in model.names(in_group)]
         return h[:, rows, cols]
 
-    T = diag("u", "d_phi")
+    T = diag("u", model.loop_input)
     return {"S": 1.0 - T, "T": T, "L": T / (1.0 - T),
             "disturbance_to_error": diag("error", "d_phi"),
             "noise_to_force": diag("force", "noise"), "estimate": diag("d_hat", "f_dis")}

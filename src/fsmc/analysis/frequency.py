@@ -8,15 +8,20 @@ A loop of n axes has n function coordinates: the per-coordinate and per-axis tra
 (..., n_f, n) arrays, one column per coordinate (axis) in the model's order
 (``model.coordinates``, ``model.axes``).
 
-**Loops, per function coordinate (loop-at-a-time, broken at the plant input).** With the
-function-space disturbance ``d_phi[c]`` entering at the plant input (leg forces
-``mass_nominal J^-1 d_phi``, positive opposing the motion) and the applied force seen in
-function space, ``u[c] = J F / mass_nominal``, the closed-loop transfer
+**Loops, per function coordinate (loop-at-a-time, broken at the plant input).** With a
+function-space force ``d_in[c]`` entering at the plant input, with the command (leg forces
+``mass_nominal J^-1 d_in``, positive opposing the motion, added where ``f_in`` is: after
+the computation delay, before an actuator lag, at the motor of a two-inertia axis) and the
+command seen in function space, ``u[c] = J F / mass_nominal``, read at the same point, the
+closed-loop transfer
 
-    T_c(z) = u[c] / d_phi[c]          (all other loops closed)
+    T_c(z) = u[c] / d_in[c]          (all other loops closed)
 
 is the complementary sensitivity at the plant input: it is 1 at DC, where the controller
-balances the disturbance. The input sensitivity is ``S_c = 1 - T_c`` and the loop gain of
+balances the disturbance. On a rigid axis without lag ``d_in`` and the disturbance
+``d_phi`` (which acts with the disturbance forces, after a lag) are the same input; with a
+lag or a compliant axis only ``d_in`` breaks the loop at one point, where ``u`` is read
+(``u / d_phi`` then leaves the lag out of the loop, and its margins would read too large). The input sensitivity is ``S_c = 1 - T_c`` and the loop gain of
 coordinate c with the other loops closed is ``L_c = T_c / (1 - T_c)`` (negative feedback,
 ``T = L/(1 + L)``). With an exact model (true mass = nominal, linear map) the coordinates
 decouple and ``L_c`` is the coordinate's own loop.
@@ -208,8 +213,10 @@ def reference_response(model: LinearModel, freqs, output_group: str = "error") -
 
 
 def complementary_sensitivity(model: LinearModel, freqs) -> jax.Array:
-    """``T_c = u[c] / d_phi[c]`` per function coordinate: complex (..., n_f, n)."""
-    return _diagonal(model, freqs, "u", "d_phi")
+    """``T_c = u[c] / d_in[c]`` per function coordinate, the loop broken at the command
+    (`LinearModel.loop_input`; equal to ``u[c] / d_phi[c]`` on rigid axes without lag):
+    complex (..., n_f, n)."""
+    return _diagonal(model, freqs, "u", model.loop_input)
 
 
 def sensitivity(model: LinearModel, freqs) -> jax.Array:

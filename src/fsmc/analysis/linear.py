@@ -36,6 +36,11 @@ Inputs (per sample, held over the sample like the simulator's signals):
   positive q) that the force sensor measures, as the operator's hand and the environment are
   measured: the terminals of a bilateral pair (`fsmc.analysis.hybrid_matrix`; the operator's
   force on the master is ``-f_ext[master]``, the environment's on the slave ``f_ext[slave]``).
+- ``d_in[c]`` [m/s^2]: ``d_phi[c]`` entering at the input break point instead, with the
+  command (as ``f_in``: after the computation delay, before the actuator lag, at the motor
+  of a two-inertia axis), in d_phi's sign. The loop-at-a-time transfers are read from it:
+  ``T_c = u[c] / d_in[c]``, ``S_c = 1 - T_c``, ``L_c = T_c / S_c`` break coordinate c's loop
+  at one point, where ``u`` is read. On a rigid axis without lag its columns equal d_phi's.
 
 Outputs: ``error[c]`` [m] (``phi(q) - phi_ref`` of the true state, the simulator's
 ``Trajectory.phi - phi_ref``), ``force[i]`` [N] (the leg force command in force, after
@@ -86,7 +91,7 @@ from fsmc.rollout.validate import check_environment, check_gains, check_plant
 
 DEFAULT_DT = 1e-4  # s, the paper's sample time (used when no scenario is given)
 PAPER_COORDINATES = ("z", "AM3", "BM2")  # eq. 26's coordinates, as signal names
-INPUT_GROUPS = ("f_dis", "d_phi", "noise", "ref", "ref_vel", "ref_acc", "f_in", "f_ext")
+INPUT_GROUPS = ("f_dis", "d_phi", "noise", "ref", "ref_vel", "ref_acc", "f_in", "f_ext", "d_in")
 OUTPUT_GROUPS = ("error", "force", "d_hat", "u", "velocity", "sensed")
 PER_AXIS = frozenset({"f_dis", "noise", "force", "d_hat", "f_in", "f_ext", "velocity", "sensed"})
 # (the other groups: per coordinate)
@@ -212,6 +217,13 @@ class LinearModel:
         """The input (or output) names of a group, e.g. ``names("f_dis")``."""
         pool = self.inputs if kind == "input" else self.outputs
         return tuple(n for n in pool if _group_of(n) == group)
+
+    @property
+    def loop_input(self) -> str:
+        """The input group at which the loop-at-a-time transfers break each coordinate's loop:
+        ``"d_in"`` (`fsmc.linearize`'s models), else ``"d_phi"`` (a model built from matrices
+        with d_phi as its break point, `fsmc.analysis.compare`)."""
+        return "d_in" if self.names("d_in") else "d_phi"
 
     def select(self, inputs=None, outputs=None) -> "LinearModel":
         """The sub-model from the named ``inputs`` to the named ``outputs`` (default all)."""
@@ -489,13 +501,15 @@ def _linearize(plant, gains, dt, environment, at, controller, n_sub, reduce, mov
     def closed_loop(x, u):
         """One sample of the loop in deviation-free coordinates: (x_next - shift, y)."""
         s = embed(unravel(x))
-        f_dis, d_phi, noise, r, rv, ra, f_in, f_ext = (
+        f_dis, d_phi, noise, r, rv, ra, f_in, f_ext, d_in = (
             tuple(u[n_ax * j + i] for i in range(n_ax)) for j in range(len(INPUT_GROUPS)))
         hand = None
         if loop.operator_axis is not None:  # the hand rests where the master is held
             i = loop.operator_axis
             hand = (q_op[i] if at.hand is None else at.hand, v_op[i])
         f_fun = each(lambda mi, v: mi * v, mn, fm.to_robot(q_op, d_phi))
+        # d_in: d_phi's forces where f_in enters, with the command (the loops' break point)
+        f_in = each(lambda a, mi, v: a - mi * v, f_in, mn, fm.to_robot(q_op, d_in))
         inputs = Inputs(
             k=jnp.int32(1), q_ref=q_op,
             phi_ref=each(lambda a, b: a + b, phi_op, r),

@@ -231,10 +231,10 @@ def _grid(model: LinearModel, freqs):
 @batched()
 def loop_report(model: LinearModel, freqs=None) -> LoopReport:
     """`LoopReport` (margins, peak sensitivity, bandwidth) of each function coordinate's loop,
-    ``T_c = u[c]/d_phi[c]``, ``S_c = 1 - T_c``, ``L_c = T_c/S_c``: (..., n) arrays, one entry
+    ``T_c = u[c]/d_in[c]``, ``S_c = 1 - T_c``, ``L_c = T_c/S_c``: (..., n) arrays, one entry
     per coordinate (``model.coordinates``).
     ``freqs``: the search grid [Hz] (default `frequency_grid`)."""
-    m = model.select(model.names("d_phi"), model.names("u", "output"))
+    m = model.select(model.names(model.loop_input), model.names("u", "output"))
     return nan_unless(finite_model(model), _analyse(m, _grid(model, freqs), open_loop=False))
 
 

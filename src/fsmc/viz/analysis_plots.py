@@ -31,7 +31,7 @@ from fsmc.viz.plots import FUNCTIONS
 
 KINDS = {  # name -> (the model-level function, what it is, its symbol, unit of the magnitude)
     "S": (an.sensitivity, "input sensitivity S = 1 - T", "S", ""),
-    "T": (an.complementary_sensitivity, "complementary sensitivity T = u / d_phi", "T", ""),
+    "T": (an.complementary_sensitivity, "complementary sensitivity T = u / d_in", "T", ""),
     "L": (an.loop_gain, "loop gain L = T / (1 - T)", "L", ""),
     "disturbance_to_error": (an.disturbance_to_error, "error per function-space disturbance",
                              "error / d_phi", "m/(m/s^2)"),
