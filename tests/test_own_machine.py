@@ -268,6 +268,24 @@ def test_gains_start_from_a_saved_file(tmp_path):
     assert float(st.gains0().Q[1]) == 2.0
 
 
+@pytest.mark.parametrize("name", fsmc.machines.names())
+def test_saved_gains_of_every_machine_reload_with_its_number_of_coordinates(tmp_path, name):
+    """A machine of one axis writes lists of one entry; they read back as n = 1, not as the
+    paper's three coordinates (which broke tune, export and studies on such a machine)."""
+    gains = fsmc.machines.get(name).gains
+    for path in (save_gains(gains, tmp_path / "g.json"),
+                 TuneResult(gains=gains, history=np.array([1.0]),
+                            history_simulations=np.array([10]), gains_history={},
+                            holdout_before={"rms_error": 2.0}, holdout_after={"rms_error": 1.0},
+                            simulations=10, params=("C",),
+                            selected=(), stages=[], warnings=()).save(tmp_path / "r.json")):
+        again = load_gains(path)
+        assert again.n == gains.n
+        for field in ("C", "D", "g", "Gamma", "K_f"):
+            np.testing.assert_array_equal(np.asarray(getattr(again, field)),
+                                          np.asarray(getattr(gains, field)))
+
+
 def test_results_save_and_reload_to_equal_objects(tmp_path):
     res = TuneResult(gains=fsmc.paper_gains(C=41.0), history=np.array([1.0, 0.5]),
                      history_simulations=np.array([60, 120]), gains_history={"C": np.ones((2, 3))},

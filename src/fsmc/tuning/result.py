@@ -172,8 +172,9 @@ def gains_dict(gains: Gains) -> dict[str, list[float]]:
 
 def gains_from_mapping(mapping, where: str = "gains", n: int | None = None) -> Gains:
     """Gains from ``{field: number or [n numbers]}`` (missing fields keep the defaults of
-    `fsmc.Gains.create`); n is ``n``, else the length of the lists, else 3 (the paper's
-    coordinates); unknown fields and bad values are errors naming them."""
+    `fsmc.Gains.create`); n is ``n``, else the length of the lists (1 where every list has one
+    entry), else 3 (the paper's coordinates, for numbers only); unknown fields and bad values
+    are errors naming them."""
     if not isinstance(mapping, dict):
         raise ValueError(f"{where} must be a mapping of gain fields, got {type(mapping).__name__}")
     unknown = sorted(set(mapping) - set(DEFAULTS))
@@ -183,7 +184,10 @@ def gains_from_mapping(mapping, where: str = "gains", n: int | None = None) -> G
 
     lengths = {k: len(v) for k, v in mapping.items() if isinstance(v, list) and len(v) != 1}
     if n is None:
-        n = next(iter(lengths.values()), PAPER_COORDINATES)
+        # lists of one entry beside longer ones broadcast; lists all of one entry are a
+        # machine of one axis (as the package writes them: a list per field)
+        ones = any(isinstance(v, list) and len(v) == 1 for v in mapping.values())
+        n = next(iter(lengths.values()), 1 if ones else PAPER_COORDINATES)
     fields = {}
     for k, v in mapping.items():
         vals = v if isinstance(v, list) else [v]
