@@ -78,6 +78,40 @@ def test_identify_resonance_damping_and_lag(sensor_location):
     assert "coupling_stiffness = " in fit.plant_toml()
 
 
+@pytest.mark.parametrize("sensor_location", ("motor", "load"))
+def test_closed_loop_replay_compares_the_recorded_side(sensor_location):
+    """The closed-loop replay simulates the recorded run and compares the side the sensor
+    read: at the true plant the residual is the quantiser's (a motor record compared with the
+    load's position once left 5e-5 m of the transmission's deflection), and a fit of the
+    stiffness from 25 % off recovers it from the motor's record."""
+    with jax.enable_x64(True):
+        true = stage(actuator_bandwidth=None, quantum=1e-9)
+        t = np.arange(4000) * DT
+        q_ref = (2e-5 * np.sin(2 * np.pi * 3.0 * t) + 2e-7 * np.sin(2 * np.pi * 250.0 * t))[:, None]
+        ref = fsmc.references.Reference(q_ref, np.gradient(q_ref, DT, axis=0),
+                                        np.gradient(np.gradient(q_ref, DT, axis=0), DT, axis=0))
+        sc = fsmc.Scenario.from_reference(ref, DT)
+        ctrl = fsmc.Controller(function_map=fsmc.FunctionMap.identity(1),
+                               sensor_location=sensor_location)
+        # gains the non-collocated (load-sensed) loop is stable with (C 200 puts a pole at
+        # |z| = 1.04 there: a limit cycle, chaotic in the last bits of the plant's numbers)
+        gains = fsmc.Gains.create(1, C=50.0, D=100.0, g=300.0)
+        tr = fsmc.simulate(true, gains, sc, controller=ctrl)
+        rec = dict(dt=DT, q_meas=np.asarray(tr.q_meas), q_ref=ref.q, qd_ref=ref.qd,
+                   qdd_ref=ref.qdd)
+        at_truth = identify(true, rec, params=("coupling_stiffness",), mode="closed_loop",
+                            gains=gains, controller=ctrl, iterations=0, progress=False,
+                            sensor_location=sensor_location)
+        assert float(np.max(at_truth.residual_rms)) < 1e-9  # the 1 nm quantiser
+        if sensor_location == "load":  # the loop holds the load on its reference whatever
+            return                      # the stiffness: the record says little about k
+        fit = identify(true.replace(coupling_stiffness=1.5e6), rec,
+                       params=("coupling_stiffness",), mode="closed_loop", gains=gains,
+                       controller=ctrl, progress=False, sensor_location=sensor_location)
+    k = float(np.asarray(fit.plant.coupling_stiffness)[0])
+    assert abs(k / 2e6 - 1) < 0.01, k
+
+
 def test_real_axis_params_need_a_plant_with_those_terms():
     with pytest.raises(ValueError, match="real-axis terms"):
         identify(fsmc.Plant.create(mass=[2.0], force_limit=100.0),

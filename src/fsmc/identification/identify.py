@@ -452,7 +452,7 @@ def identify(plant0: Plant, data: dict, params: Sequence[str] = PARAMS, *,
             raise ValueError(f"closed-loop replay needs the recorded references (q_ref1..q_ref{n_axes}), "
                              "gains and controller")
         run = _closed_loop(plant0, params, dt, n_sub, sig, q_meas, n_fit, gains, controller,
-                           theta0, iterations, tol, progress)
+                           theta0, iterations, tol, progress, sensor_location)
     theta, hist, converged, J, r, r_val, simulated = run
     P = len(params)
     to_plant = _pack(plant0, params)
@@ -571,7 +571,7 @@ def _open_loop(plant0, params, dt, n_sub, data, q_meas, n_fit, segment, theta0, 
 
 
 def _closed_loop(plant0, params, dt, n_sub, data, q_meas, n_fit, gains, controller, theta0,
-                 iterations, tol, progress):
+                 iterations, tol, progress, sensor_location="motor"):
     from fsmc.rollout.simulation import run_trajectory
     from fsmc.rollout.validate import check_inputs
 
@@ -592,9 +592,12 @@ def _closed_loop(plant0, params, dt, n_sub, data, q_meas, n_fit, gains, controll
     check_inputs(plant0, gains, sc, controller, None, key)
     qm = jnp.asarray(q_meas)
 
+    # the recorded positions are the motor's or the load's (the same on a rigid axis)
+    motor = sensor_location == "motor"
+
     def sim(theta):
         traj = run_trajectory(to_plant(theta), gains, sc, key, None, controller)
-        return traj.q - qm
+        return (traj.q_motor if motor else traj.q) - qm
 
     @jax.jit
     def res_jac(theta):

@@ -10,6 +10,13 @@ Columns (units in brackets):
     qd_ref1 .. qd_refn      m/s                                 (or qd_ref (N, n))
     qdd_ref1 .. qdd_refn    m/s^2                               (or qdd_ref (N, n))
     f_dis1 .. f_disn        N, known disturbance per axis       (or f_dis (N, n))
+    qd_meas1 .. qd_measn    m/s, the controller's velocity estimate (or qd_meas (N, n))
+    f_meas1 .. f_measn      N, measured interaction forces      (or f_meas (N, n))
+    f_ref1 .. f_refn        N, function-space force references  (or f_ref (N, n))
+
+The last three are what a controller also logs (``fsmc export --verify`` writes them in its
+``trajectory.csv``, a record of the simulated run); they are read and kept, and the
+identification does not use them.
 
 Per-axis signals come as n numbered columns ``1..n`` (CSV or NPZ) or one (N, n) NPZ array;
 n is read from the columns present, and every signal of a record must have the same n (the
@@ -36,6 +43,9 @@ import numpy as np
 SIGNALS = {  # name -> (numbered column prefix, unit)
     "q_meas": ("q", "m"), "force": ("F", "N"), "q_ref": ("q_ref", "m"),
     "qd_ref": ("qd_ref", "m/s"), "qdd_ref": ("qdd_ref", "m/s^2"), "f_dis": ("f_dis", "N"),
+    # what a controller also logs (the columns of `fsmc export --verify`'s trajectory.csv):
+    # read and kept, not used by the identification
+    "qd_meas": ("qd_meas", "m/s"), "f_meas": ("f_meas", "N"), "f_ref": ("f_ref", "N"),
 }
 MAX_BYTES = 1 << 30
 
