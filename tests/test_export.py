@@ -134,6 +134,12 @@ def test_contact_with_the_force_loop_equals_the_simulator(tmp_path, estimator, f
     f_meas = rec[:, [header.index(f"f_meas{i}") for i in (1, 2, 3)]]
     total = f_meas.sum(axis=1)
     assert total[: N // 2].max() > 5.0 and total[-500:].max() == 0.0
+    # and it is a record: read_record (what fsmc identify reads) takes every column
+    from fsmc.identification.records import read_record
+
+    again = read_record(tmp_path / "c" / "trajectory.csv")
+    np.testing.assert_array_equal(again["f_meas"], f_meas)
+    assert {"q_meas", "q_ref", "qd_meas", "f_ref", "force"} <= set(again)
 
 
 def test_the_float_code_is_float_throughout(tmp_path):

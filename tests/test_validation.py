@@ -159,3 +159,14 @@ def test_bools_are_not_numbers():
         fsmc.Controller(smoothing=True)
     with pytest.raises(ValueError, match="segment"):
         fsmc.evaluate(PLANT, GAINS, SC, segment=True)
+
+
+def test_a_run_of_one_sample_has_the_metrics_of_evaluate():
+    """One sample: no force increment, so chattering is 0 from the trajectory as from the
+    running sums (the trajectory's mean over an empty difference was NaN)."""
+    sc = fsmc.paper_scenario(horizon=1e-4)
+    traj = sim(sc=sc)
+    got = fsmc.metrics.summary(traj)
+    want = fsmc.evaluate(PLANT, GAINS, sc, metrics=("rms_error", "chattering"))
+    assert got["chattering"] == 0.0 == float(want["chattering"])
+    np.testing.assert_allclose(got["rms_error"], float(want["rms_error"]), rtol=1e-12)

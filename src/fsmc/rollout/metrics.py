@@ -62,8 +62,11 @@ def rms_force(traj: Trajectory) -> jax.Array:
 
 
 def chattering(traj: Trajectory) -> jax.Array:
-    """Mean absolute force increment per sample, over samples 1..N-1 and axes [N]."""
-    return jnp.mean(jnp.abs(jnp.diff(traj.force, axis=-2)))
+    """Mean absolute force increment per sample, over samples 1..N-1 and axes [N] (0 for a
+    run of one sample, as `fsmc.evaluate` gives it)."""
+    d = jnp.abs(jnp.diff(traj.force, axis=-2))
+    n = traj.force.shape[-2]
+    return jnp.sum(d, axis=(-2, -1)) / (traj.force.shape[-1] * max(n - 1, 1))
 
 
 ALL = {
