@@ -83,3 +83,24 @@ def test_float32_disk_margins_agree_with_float64():
         assert np.isfinite(multi32) and np.all(np.isfinite(loop32)), estimator
         np.testing.assert_allclose(multi32, multi64, rtol=1e-4, err_msg=estimator)
         np.testing.assert_allclose(loop32, loop64, rtol=1e-4, err_msg=estimator)
+
+
+def test_float32_transparency_band_agrees_with_float64():
+    """H22 of a transparent pair is a difference of products that cancels at low frequency:
+    evaluated in float32 its rounding read as a deviation, and the band of gains tuned for
+    the stiff wall came out 0.012 Hz instead of 3.07 Hz. `transparency` evaluates H in
+    float64 from the model (here a float32 linearisation)."""
+    pair = fsmc.machines.get("bilateral")
+    freqs = np.geomspace(0.01, 1000.0, 200)
+    out = {}
+    for gname, gains in (("start", pair.gains),
+                         ("tuned", pair.gains.replace(g=[2213.55] * 2, g_v=[14422.4] * 2,
+                                                      Gamma=[0.0, 0.18861], K_f=[0.0, 40.0]))):
+        for x64 in (False, True):
+            with jax.enable_x64(x64):
+                lin = fsmc.linearize(pair.plant, gains, pair.controller())
+                out[gname, x64] = fsmc.analysis.transparency(lin, freqs)
+        lo, hi = out[gname, False], out[gname, True]
+        assert lo.band == hi.band > 0.1, (gname, lo.band, hi.band)
+        np.testing.assert_allclose(lo.max_deviation, hi.max_deviation, rtol=1e-4)
+    assert out["tuned", True].band > 10 * out["start", True].band  # tuned: 3.07 against 0.30 Hz

@@ -69,13 +69,39 @@ def hybrid_matrix(lin: LinearModel, freqs, *, master=0, slave=1) -> jnp.ndarray:
         raise ValueError(f"hybrid_matrix: master and slave are the same axis {m!r}")
     G = frequency_response(lin, freqs, inputs=(f"f_ext[{m}]", f"f_ext[{s}]"),
                            outputs=(f"velocity[{m}]", f"velocity[{s}]"))
-    # admittance from (F_h, F_e) = (-f_ext[m], f_ext[s]) to (v_m, v_s)
+    return _from_admittance(G, jnp)
+
+
+def _from_admittance(G, xp):
+    """H from the responses ``G`` (..., F, 2, 2) of (velocity[m], velocity[s]) to (f_ext[m],
+    f_ext[s]), with the admittance from (F_h, F_e) = (-f_ext[m], f_ext[s]) to (v_m, v_s)."""
     Y11, Y12, Y21, Y22 = -G[..., 0, 0], G[..., 0, 1], -G[..., 1, 0], G[..., 1, 1]
     H11 = 1.0 / Y11
     H12 = -Y12 / Y11
     H21 = -Y21 / Y11
     H22 = -(Y11 * Y22 - Y12 * Y21) / Y11
-    return jnp.stack([jnp.stack([H11, H12], -1), jnp.stack([H21, H22], -1)], -2)
+    return xp.stack([xp.stack([H11, H12], -1), xp.stack([H21, H22], -1)], -2)
+
+
+def _hybrid_matrix_float64(lin: LinearModel, freqs, master, slave) -> np.ndarray:
+    """`hybrid_matrix` of one model evaluated on the host in float64 (NumPy) from its
+    matrices, whatever the precision they were computed in. H22 is a difference of products
+    that cancels where the pair is transparent (H22 -> 0 at low frequency), and in float32 the
+    rounding of that difference alone reads as a deviation: the band of the bilateral pair at
+    gains tuned for the stiff wall (g 2214, g_v 14422, Gamma 0.189, K_f 40) came out 0.012 Hz
+    in float32 arithmetic and 3.07 Hz in float64 from the same float32 matrices, as from a
+    float64 linearisation."""
+    m, s = _axis(lin, master, "master"), _axis(lin, slave, "slave")
+    if m == s:
+        raise ValueError(f"hybrid_matrix: master and slave are the same axis {m!r}")
+    A, B, C, D = (np.asarray(x, np.float64) for x in (lin.A, lin.B, lin.C, lin.D))
+    cols = [lin.input_index(f"f_ext[{a}]") for a in (m, s)]
+    rows = [lin.output_index(f"velocity[{a}]") for a in (m, s)]
+    z = np.exp(2j * np.pi * np.asarray(freqs, np.float64) * float(np.asarray(lin.dt)))
+    eye = np.eye(A.shape[-1])
+    X = np.linalg.solve(z[:, None, None] * eye - A, np.broadcast_to(B[:, cols], (len(z),) + B[:, cols].shape))
+    G = C[rows] @ X + D[np.ix_(rows, cols)]
+    return _from_admittance(G, np)
 
 
 class Transparency(NamedTuple):
@@ -90,8 +116,8 @@ class Transparency(NamedTuple):
 
 def transparency(lin: LinearModel, freqs, *, tol: float = 0.1, scale: float = 10.0,
                  band_limit: float | None = None, master=0, slave=1) -> Transparency:
-    """The hybrid matrix over ``freqs`` [Hz] (ascending), its deviation from ideal and the
-    transparency band: the top frequency up to which every entry stays within ``tol`` of
+    """The hybrid matrix over ``freqs`` [Hz] (ascending; evaluated in float64 on the host from
+    the model, whatever its precision), its deviation from ideal and the transparency band: the top frequency up to which every entry stays within ``tol`` of
     ideal (``|H11| / scale``, ``|H12 - 1|``, ``|H21 + 1|``, ``|H22| scale``, ``scale`` in
     N s/m). ``max_deviation``: the largest of them up to ``band_limit`` [Hz] (default the whole
     grid)."""
@@ -105,9 +131,15 @@ def transparency(lin: LinearModel, freqs, *, tol: float = 0.1, scale: float = 10
             band_limit, (int, float, np.number)) or not (np.isfinite(band_limit) and band_limit > 0)):
         raise ValueError(f"transparency band_limit must be a positive frequency [Hz] or None, "
                          f"got {band_limit!r}")
-    H = np.asarray(hybrid_matrix(lin, f, master=master, slave=slave))
-    if H.ndim != 3:
+    if not isinstance(lin, LinearModel):
+        raise ValueError(f"transparency needs a fsmc.analysis.LinearModel, got {type(lin).__name__}")
+    if np.ndim(lin.A) != 2:
         raise ValueError("transparency takes one model, not a batch; map over the batch")
+    if not lin.names("f_ext") or not lin.names("velocity", kind="output"):
+        raise ValueError("transparency needs a model from fsmc.linearize (its f_ext inputs and "
+                         "velocity outputs)")
+    # in float64 on the host whatever the model's precision (`_hybrid_matrix_float64`)
+    H = _hybrid_matrix_float64(lin, f, master, slave)
     dev = np.abs(H - IDEAL)
     dev[:, 0, 0] /= scale
     dev[:, 1, 1] *= scale
