@@ -33,12 +33,19 @@ def test_tiny_benchmark_writes_table_json_and_figure(tmp_path):
     saved = json.loads((tmp_path / "out" / "tuners.json").read_text())
     assert saved["rows"] == json.loads(json.dumps(r["rows"]))
     assert (tmp_path / "out" / "tuners_convergence.png").read_bytes()[:4] == b"\x89PNG"
+    # fresh seeds beside an earlier run's: seed 1 alone is the earlier run's seed 1
+    later = tuner_bench.run([str(study)], [120], 1, ["random"], progress=False, holdout=3,
+                            first_seed=1)
+    (again,) = later["runs"]
+    earlier = next(x for x in r["runs"] if x["method"] == "random" and x["seed"] == 1)
+    assert again["seed"] == 1 and again["objective_members"] == earlier["objective_members"]
 
 
 @pytest.mark.parametrize("argv, match", [
     (["--budgets", "0"], "--budgets"), (["--seeds", "0"], "--seeds"),
     (["--studies", "nope"], "unknown benchmark study 'nope'"), (["--methods", "sgd"], "--methods"),
     (["--holdout", "0"], "--holdout"), (["--wall", "--devices", "0"], "--devices"),
+    (["--first-seed", "-1"], "--first-seed"),
     (["--wall", "--devices", "two"], "got 'two'"), (["--wall", "--methods", "sgd"], "--methods"),
     (["--equal-time", "--budgets", "100,200"], "one budget"),
     (["--equal-time", "--methods", "cmaes"], "must include 'tuned'"),

@@ -446,6 +446,9 @@ def add_parser(subparsers) -> None:
     t.add_argument("--budgets", default=None, metavar="LIST",
                    help="simulations per run (default: 2000,8000; with --equal-time 2000)")
     t.add_argument("--seeds", type=int, default=4, metavar="N", help="seeds per study and budget")
+    t.add_argument("--first-seed", type=int, default=0, metavar="K",
+                   help="the first seed (seeds K .. K + N - 1; default 0), for fresh seeds "
+                   "beside an earlier run's")
     t.add_argument("--studies", default=None, metavar="LIST",
                    help=f"studies (default: {','.join(__import__('fsmc.app.tuner_bench', fromlist=['x']).STUDIES)})")
     t.add_argument("--methods", default=None, metavar="LIST",

@@ -310,7 +310,10 @@ def plot_convergence(runs: list[dict]):
 
 
 def run(studies, budgets, seeds: int, methods, out=None, progress: bool = True,
-        holdout: int = HOLDOUT) -> dict:
+        holdout: int = HOLDOUT, first_seed: int = 0) -> dict:
+    """Every method on every study and budget for the seeds ``first_seed ..
+    first_seed + seeds - 1`` (``key = jax.random.key(seed)``; the held-out draws are the same
+    for every seed and method)."""
     from fsmc.studies import study as fstudy
     from fsmc.tuning.baselines import check_methods
 
@@ -323,7 +326,7 @@ def run(studies, budgets, seeds: int, methods, out=None, progress: bool = True,
     bar = tqdm(total=total, desc="tuner bench", unit="run", disable=not progress)
     for s, st in loaded.items():
         for b in budgets:
-            for seed in range(seeds):
+            for seed in range(first_seed, first_seed + seeds):
                 for m in methods:
                     r = run_one(st, m, b, seed, holdout)
                     r["study"] = s
@@ -390,6 +393,8 @@ def run_from_args(args) -> int:
         args.parser.error(f"--budgets must be positive integers separated by commas, got {args.budgets!r}")
     if args.seeds < 1:
         args.parser.error(f"--seeds must be >= 1, got {args.seeds}")
+    if args.first_seed < 0:
+        args.parser.error(f"--first-seed must be >= 0, got {args.first_seed}")
     if args.holdout < 1:
         args.parser.error(f"--holdout must be >= 1, got {args.holdout}")
     studies = names(args.studies) if args.studies else list(STUDIES)
@@ -429,7 +434,7 @@ def run_from_args(args) -> int:
         for s in studies:
             study_path(s)
         result = run(studies, budgets, args.seeds, methods, out=args.out, progress=True,
-                     holdout=args.holdout)
+                     holdout=args.holdout, first_seed=args.first_seed)
     except ValueError as err:
         args.parser.error(str(err))
     print(json.dumps(result["rows"], indent=2) if args.json else result["table"])
