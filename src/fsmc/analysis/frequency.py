@@ -21,8 +21,9 @@ is the complementary sensitivity at the plant input: it is 1 at DC, where the co
 balances the disturbance. On a rigid axis without lag ``d_in`` and the disturbance
 ``d_phi`` (which acts with the disturbance forces, after a lag) are the same input; with a
 lag or a compliant axis only ``d_in`` breaks the loop at one point, where ``u`` is read
-(``u / d_phi`` then leaves the lag out of the loop, and its margins would read too large). The input sensitivity is ``S_c = 1 - T_c`` and the loop gain of
-coordinate c with the other loops closed is ``L_c = T_c / (1 - T_c)`` (negative feedback,
+(``u / d_phi`` then leaves the lag out of the loop, and its margins would read too large).
+The input sensitivity is ``S_c = 1 - T_c`` and the loop gain of coordinate c with the other
+loops closed is ``L_c = T_c / (1 - T_c)`` (negative feedback,
 ``T = L/(1 + L)``). With an exact model (true mass = nominal, linear map) the coordinates
 decouple and ``L_c`` is the coordinate's own loop.
 
@@ -98,7 +99,7 @@ def finite_model(model: LinearModel) -> jax.Array:
     (`fsmc.linearize`), and its margins are then NaN too, not numbers that read as a verdict
     on the loop. Checked explicitly, not left to NaN propagation: XLA:CPU (jaxlib 0.10.2)
     drops NaN from min and max reductions over a few thousand elements (README "Known
-    issues"), such as a margin's minimum over a frequency grid.""" 
+    issues"), such as a margin's minimum over a frequency grid."""
     ok = jnp.isfinite(jnp.asarray(model.dt))  # () or the batch shape (...)
     for a in (model.A, model.B, model.C, model.D):
         ok = ok & jnp.all(jnp.isfinite(a), axis=(-2, -1))

@@ -59,17 +59,23 @@ def hybrid_matrix(lin: LinearModel, freqs, *, master=0, slave=1) -> jnp.ndarray:
         >>> lin = fsmc.linearize(m.plant, m.gains, m.controller(ideal_sensor=True))
         >>> H = fsmc.analysis.hybrid_matrix(lin, [1.0, 10.0, 100.0])
     """
-    if not isinstance(lin, LinearModel):
-        raise ValueError(f"hybrid_matrix needs a fsmc.analysis.LinearModel, got {type(lin).__name__}")
-    if not lin.names("f_ext") or not lin.names("velocity", kind="output"):
-        raise ValueError("hybrid_matrix needs a model from fsmc.linearize (its f_ext inputs and "
-                         "velocity outputs)")
-    m, s = _axis(lin, master, "master"), _axis(lin, slave, "slave")
-    if m == s:
-        raise ValueError(f"hybrid_matrix: master and slave are the same axis {m!r}")
+    m, s = _terminals(lin, master, slave, "hybrid_matrix")
     G = frequency_response(lin, freqs, inputs=(f"f_ext[{m}]", f"f_ext[{s}]"),
                            outputs=(f"velocity[{m}]", f"velocity[{s}]"))
     return _from_admittance(G, jnp)
+
+
+def _terminals(lin: LinearModel, master, slave, who: str) -> tuple[str, str]:
+    """The master's and the slave's axis names of a linearised pair (checked)."""
+    if not isinstance(lin, LinearModel):
+        raise ValueError(f"{who} needs a fsmc.analysis.LinearModel, got {type(lin).__name__}")
+    if not lin.names("f_ext") or not lin.names("velocity", kind="output"):
+        raise ValueError(f"{who} needs a model from fsmc.linearize (its f_ext inputs and "
+                         "velocity outputs)")
+    m, s = _axis(lin, master, "master"), _axis(lin, slave, "slave")
+    if m == s:
+        raise ValueError(f"{who}: master and slave are the same axis {m!r}")
+    return m, s
 
 
 def _from_admittance(G, xp):
@@ -91,15 +97,14 @@ def _hybrid_matrix_float64(lin: LinearModel, freqs, master, slave) -> np.ndarray
     gains tuned for the stiff wall (g 2214, g_v 14422, Gamma 0.189, K_f 40) came out 0.012 Hz
     in float32 arithmetic and 3.07 Hz in float64 from the same float32 matrices, as from a
     float64 linearisation."""
-    m, s = _axis(lin, master, "master"), _axis(lin, slave, "slave")
-    if m == s:
-        raise ValueError(f"hybrid_matrix: master and slave are the same axis {m!r}")
+    m, s = _terminals(lin, master, slave, "transparency")
     A, B, C, D = (np.asarray(x, np.float64) for x in (lin.A, lin.B, lin.C, lin.D))
     cols = [lin.input_index(f"f_ext[{a}]") for a in (m, s)]
     rows = [lin.output_index(f"velocity[{a}]") for a in (m, s)]
     z = np.exp(2j * np.pi * np.asarray(freqs, np.float64) * float(np.asarray(lin.dt)))
     eye = np.eye(A.shape[-1])
-    X = np.linalg.solve(z[:, None, None] * eye - A, np.broadcast_to(B[:, cols], (len(z),) + B[:, cols].shape))
+    Bc = B[:, cols]
+    X = np.linalg.solve(z[:, None, None] * eye - A, np.broadcast_to(Bc, (len(z),) + Bc.shape))
     G = C[rows] @ X + D[np.ix_(rows, cols)]
     return _from_admittance(G, np)
 
@@ -117,9 +122,9 @@ class Transparency(NamedTuple):
 def transparency(lin: LinearModel, freqs, *, tol: float = 0.1, scale: float = 10.0,
                  band_limit: float | None = None, master=0, slave=1) -> Transparency:
     """The hybrid matrix over ``freqs`` [Hz] (ascending; evaluated in float64 on the host from
-    the model, whatever its precision), its deviation from ideal and the transparency band: the top frequency up to which every entry stays within ``tol`` of
-    ideal (``|H11| / scale``, ``|H12 - 1|``, ``|H21 + 1|``, ``|H22| scale``, ``scale`` in
-    N s/m). ``max_deviation``: the largest of them up to ``band_limit`` [Hz] (default the whole
+    the model, whatever its precision), its deviation from ideal and the transparency band:
+    the top frequency up to which every entry stays within ``tol`` of ideal (``|H11| /
+    scale``, ``|H12 - 1|``, ``|H21 + 1|``, ``|H22| scale``, ``scale`` in N s/m). ``max_deviation``: the largest of them up to ``band_limit`` [Hz] (default the whole
     grid)."""
     f = np.asarray(freqs, dtype=float)
     if f.ndim != 1 or f.size < 1 or not np.all(np.isfinite(f)) or np.any(f <= 0) or np.any(np.diff(f) <= 0):
@@ -131,13 +136,8 @@ def transparency(lin: LinearModel, freqs, *, tol: float = 0.1, scale: float = 10
             band_limit, (int, float, np.number)) or not (np.isfinite(band_limit) and band_limit > 0)):
         raise ValueError(f"transparency band_limit must be a positive frequency [Hz] or None, "
                          f"got {band_limit!r}")
-    if not isinstance(lin, LinearModel):
-        raise ValueError(f"transparency needs a fsmc.analysis.LinearModel, got {type(lin).__name__}")
-    if np.ndim(lin.A) != 2:
+    if isinstance(lin, LinearModel) and np.ndim(lin.A) != 2:
         raise ValueError("transparency takes one model, not a batch; map over the batch")
-    if not lin.names("f_ext") or not lin.names("velocity", kind="output"):
-        raise ValueError("transparency needs a model from fsmc.linearize (its f_ext inputs and "
-                         "velocity outputs)")
     # in float64 on the host whatever the model's precision (`_hybrid_matrix_float64`)
     H = _hybrid_matrix_float64(lin, f, master, slave)
     dev = np.abs(H - IDEAL)
