@@ -438,3 +438,41 @@ def test_checkpoint_round_trip_and_old_format(tmp_path):
     ck.save(*checkpoint_state(entries=1))
     with pytest.raises(ValueError, match="different run"):
         checkpoint.Checkpointer(tmp_path, "b" * 64).load()
+
+
+# ---------------------------------------------------------------- compile cache
+
+
+def test_compile_cache_is_reused_by_a_later_process(tmp_path):
+    """`--compile-cache DIR`: the first run fills DIR; a second process running the same
+    programs reads them back and writes no entry (JAX writes one only when it compiled the
+    program: a recompiled program would rewrite its file), and gets the same numbers."""
+    cache = tmp_path / "cache"
+    env = {k: v for k, v in os.environ.items() if k != "FSMC_COMPILE_CACHE"}
+    env["JAX_LOG_COMPILES"] = "1"  # JAX then logs each persistent-cache hit
+    args = ["--grid", "C=10:100:2", "--grid", "D=20:50:2", "--horizon", "0.003",
+            "--no-progress", "--compile-cache", str(cache)]
+
+    def run(out):
+        proc = subprocess.run([sys.executable, "-m", "fsmc.app.cli", "sweep", *args, "--out",
+                               str(tmp_path / out)], env=env, capture_output=True, text=True,
+                              timeout=600)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        hit = "Persistent compilation cache hit for 'jit_sweep_chunk'" in proc.stderr
+        return sorted((p.name, p.stat().st_mtime_ns) for p in cache.iterdir()), hit, json.loads(
+            (tmp_path / out / "sweep.json").read_text())
+
+    first, hit, a = run("a")
+    assert any(n.startswith("jit_sweep_chunk-") for n, _ in first) and not hit, first
+    second, hit, b = run("b")
+    assert second == first and hit
+    assert (a["mean_over_keys"], a["best"]) == (b["mean_over_keys"], b["best"])
+
+
+def test_compile_cache_that_is_a_file_is_refused(tmp_path, capsys, monkeypatch, no_work):
+    bad = tmp_path / "afile"
+    bad.write_text("x")
+    code, err = _cli(["sweep", "--out", str(tmp_path / "o"), "--compile-cache", str(bad)],
+                     capsys, monkeypatch)
+    assert code == 2 and "compile cache" in err and "afile" in err and "not a folder" in err
+    assert not (tmp_path / "o").exists()

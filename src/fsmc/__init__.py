@@ -26,7 +26,7 @@ from fsmc.model.plant import Plant, paper_plant
 from fsmc.model.scenario import Scenario, function_disturbance, paper_scenario, sine_scenario
 from fsmc import machines
 from fsmc.machines import Machine
-from fsmc.devices import use_all_cpu_cores
+from fsmc.devices import use_all_cpu_cores, use_compile_cache
 from fsmc.model import references
 from fsmc.rollout import metrics
 from fsmc.rollout.gradients import value_and_grad
@@ -69,7 +69,7 @@ __all__ = ["Machine", "machines", "sine_scenario", "baseline", "tune_pareto", "P
     "Controller", "Environment", "EQ26", "FunctionMap", "Gains", "Operator", "Plant", "Scenario",
     "Trajectory", "function_disturbance", "metrics", "paper_gains", "paper_plant",
     "paper_scenario", "simulate", "evaluate", "sweep", "batch_gains", "tune",
-    "random_search", "TuneResult", "references", "value_and_grad", "use_all_cpu_cores",
+    "random_search", "TuneResult", "references", "value_and_grad", "use_all_cpu_cores", "use_compile_cache",
     "load_gains", "load_result", "save_gains", "identify", "Identification", "analysis",
     "linearize",
 ]

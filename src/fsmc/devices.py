@@ -39,3 +39,32 @@ def use_all_cpu_cores() -> int:
     if cores > 1:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={cores}".strip()
     return cores
+
+
+def use_compile_cache(folder) -> str:
+    """Keep every compiled program in ``folder`` (JAX's persistent compilation cache), so that
+    a later process with the same programs reads them back instead of compiling them again:
+    a study rerun with other values (gains, plant, scenario signals, seeds are traced
+    arguments) compiles nothing it compiled before. Call it before the first computation;
+    the folder is created if missing. Returns its absolute path.
+
+    Entries are keyed by the program, the jaxlib version and the compiler flags, so a stale
+    entry is never used, only missed. `use_all_cpu_cores` sets one XLA intra-op thread, the
+    setting under which writing entries has been seen safe on jaxlib 0.10.2 (README "Known
+    issues"); fsmc's commands call both (``--compile-cache DIR`` or ``FSMC_COMPILE_CACHE``).
+    """
+    import jax
+
+    path = os.path.abspath(os.fspath(folder))
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"compile cache {folder!r} is not a folder")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"compile cache {folder!r} cannot be created: {err.strerror}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ValueError(f"compile cache {folder!r} is not writable")
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path

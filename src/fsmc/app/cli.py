@@ -14,6 +14,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 
@@ -252,6 +253,12 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in SUBCOMMANDS:
         add(subparsers)
+    for name, sub in subparsers.choices.items():
+        if name != "machines":  # every command that compiles
+            sub.add_argument(
+                "--compile-cache", default=os.environ.get("FSMC_COMPILE_CACHE") or None,
+                metavar="DIR", help="keep compiled programs in DIR and reuse them in later "
+                "runs (default: $FSMC_COMPILE_CACHE if set, else off)")
     return parser
 
 
@@ -260,6 +267,14 @@ def main(argv: list[str] | None = None) -> int:
     code. Invalid arguments exit with code 2 (`SystemExit`) and a message on stderr; Ctrl-C
     ends with code 130 and one line (a tuning run resumes when run again)."""
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    if getattr(args, "compile_cache", None):
+        from fsmc.devices import use_compile_cache
+
+        use_all_cpu_cores()  # one intra-op thread before the cache writes anything
+        try:
+            use_compile_cache(args.compile_cache)
+        except ValueError as err:
+            args.parser.error(str(err))
     try:
         return args.func(args)
     except KeyboardInterrupt:
