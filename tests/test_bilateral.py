@@ -441,6 +441,59 @@ def test_hybrid_matrix_refuses_what_it_cannot_read(machine, pair_models):
         fsmc.analysis.transparency(lin, [1.0, 10.0], tol=0.0)
 
 
+def test_an_unstable_pair_has_no_transparency(machine):
+    """A pair whose loop is unstable (a load sensor behind a stiff, barely damped coupling and
+    three samples of delay) has no steady state, so no hybrid matrix: the simulator shows a
+    1 um offset between the axes growing by orders of magnitude, and `transparency` and
+    `hybrid_deviation` say so (band 0, deviation inf) instead of reading the formal response
+    as a band; the shipped pair, whose free common mode puts two poles at z = 1, is not."""
+    P = machine.plant.replace(load_mass=[0.3, 0.2], coupling_stiffness=2e5, coupling_damping=1.0)
+    ctrl = machine.controller().replace(sensor_location="load", delay=3)
+    sc = bilateral.hand_scenario(np.zeros(300)).replace(q0=np.array([1e-6, 0.0]))
+    tr = fsmc.simulate(P.replace(quantum=0.0), machine.gains, sc, controller=ctrl)
+    d = np.abs(np.asarray(tr.q[:, 0] - tr.q[:, 1]))
+    assert d[-50:].max() > 100 * d[:10].max()  # the time domain: it diverges
+    lin = fsmc.linearize(P, machine.gains, ctrl)
+    f = np.geomspace(0.1, 10.0, 32)
+    with pytest.warns(RuntimeWarning, match=r"the pair is unstable \(a pole at \|z\| = 1\.0"):
+        t = fsmc.analysis.transparency(lin, f)
+    assert t.band == 0.0 and t.max_deviation == np.inf
+    assert not fsmc.analysis.pair_stable(lin, np)
+    assert float(fsmc.analysis.hybrid_deviation(P, machine.gains, ctrl)) == np.inf
+    # the shipped pair: stable apart from its common mode, a finite deviation
+    lin0 = fsmc.linearize(machine.plant, machine.gains, machine.controller())
+    z0 = np.sort(np.abs(np.linalg.eigvals(np.asarray(lin0.A))))[::-1]
+    assert abs(z0[0] - 1) < 1e-9 and abs(z0[1] - 1) < 1e-9 and z0[2] < 0.99
+    assert fsmc.analysis.pair_stable(lin0, np)
+    assert np.isfinite(float(fsmc.analysis.hybrid_deviation(machine.plant, machine.gains,
+                                                            machine.controller())))
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(scale=-10.0), r"scale must be a positive number \[N s/m\], got -10.0"),
+    (dict(scale=0.0), r"scale must be a positive number"),
+    (dict(scale=float("nan")), r"scale must be a positive number"),
+    (dict(scale=True), r"scale must be a positive number"),
+    (dict(points=0), r"points must be an int >= 2, got 0"),
+    (dict(points=2.7), r"points must be an int >= 2, got 2.7"),
+    (dict(band=(0.0, 10.0)), r"band must be two ascending positive finite frequencies"),
+    (dict(band=(10.0, 1.0)), r"band must be two ascending"),
+    (dict(band=5.0), r"band must be two ascending"),
+])
+def test_hybrid_deviation_refuses_bad_arguments(machine, kw, match):
+    with pytest.raises(ValueError, match="hybrid_deviation " + match):
+        fsmc.analysis.hybrid_deviation(machine.plant, machine.gains, machine.controller(), **kw)
+
+
+@pytest.mark.parametrize("at, name", [
+    (dict(q_ref=float("nan")), "q_ref"), (dict(hand=float("inf")), "hand"),
+    (dict(f_dis=[float("nan"), 0.0]), "f_dis"), (dict(qd_ref=float("-inf")), "qd_ref")])
+def test_linearize_refuses_a_non_finite_operating_point(machine, at, name):
+    with pytest.raises(ValueError, match=rf"operating point's {name} must be finite"):
+        fsmc.linearize(machine.plant, machine.gains, machine.controller(),
+                       operator=machine.operator, at=fsmc.analysis.OperatingPoint(**at))
+
+
 def test_a_traced_hand_path_gets_the_central_difference_velocity():
     """`Scenario.with_hand` without a velocity under jit (the path a tracer): the velocity by
     the same second-order central differences as numpy.gradient, so the run equals the

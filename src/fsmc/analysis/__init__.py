@@ -18,7 +18,8 @@
   `delay_margin` (seconds and samples), `worst_case` over a batch of plants;
 - transparency of a bilateral pair (`fsmc.analysis.transparency`): `hybrid_matrix`
   (Hannaford's H, ideal ``[[0, 1], [-1, 0]]``), `transparency` (its deviation and band) and
-  the criterion `hybrid_deviation` (its largest deviation over a band, for tuning);
+  the criterion `hybrid_deviation` (its largest deviation over a band, for tuning), and
+  `pair_stable` (no pole beyond the unit circle but the free common mode's two at z = 1);
 - comparisons of controllers and gain sets (`fsmc.analysis.compare`).
 
 Everything is JAX: differentiable in the gains, jit-able, and batched over gain sets
@@ -48,7 +49,7 @@ from fsmc.analysis.robustness import (
     input_sensitivity, sigma_peaks, worst_case,
 )
 from fsmc.analysis.transparency import (
-    Transparency, hybrid_matrix, pair_metrics, transparency, virtual_mass,
+    Transparency, hybrid_matrix, pair_metrics, pair_stable, transparency, virtual_mass,
 )
 from fsmc.analysis.margins import LoopReport, Margins, loop_report, margins, siso_margins, siso_report
 from fsmc.analysis.linear import (
@@ -68,5 +69,5 @@ __all__ = [
     "compare",
     "DelayMargin", "DiskMargins", "SigmaPeaks", "delay_margin", "disk_margins", "input_loop",
     "input_sensitivity", "sigma_peaks", "worst_case",
-    "Transparency", "hybrid_deviation", "hybrid_matrix", "pair_metrics", "transparency", "virtual_mass",
+    "Transparency", "hybrid_deviation", "hybrid_matrix", "pair_metrics", "pair_stable", "transparency", "virtual_mass",
 ]

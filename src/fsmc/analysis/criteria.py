@@ -25,12 +25,13 @@ import inspect
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from fsmc.analysis import robustness
 from fsmc.analysis.frequency import spectral_abscissa
 from fsmc.analysis.margins import loop_report
 from fsmc.analysis.linear import linearize
-from fsmc.analysis.transparency import IDEAL, hybrid_matrix
+from fsmc.analysis.transparency import IDEAL, hybrid_matrix, pair_stable
 from fsmc.model.controller import Controller
 
 GAIN_MARGIN_KINDS = ("increase", "decrease", "nearest")
@@ -180,14 +181,34 @@ def hybrid_deviation(plant, gains, controller: Controller = Controller(), scenar
     ``|H12 - 1|``, ``|H21 + 1|``, ``|H22| scale``, ``scale`` in N s/m). 0 is ideal; at most
     ``tol`` means the transparency band reaches the top of ``band``. The pair is linearised
     without its terminations (the hand and the environment are the two ports the matrix
-    relates), so ``environment`` is not used. Differentiable in the gains."""
+    relates), so ``environment`` is not used. Differentiable in the gains. ``inf`` for an
+    unstable pair (`fsmc.analysis.transparency.pair_stable`), whose H describes no steady
+    state."""
     del environment  # the two-port is read between its terminals
-    lo, hi = band
-    f = jnp.geomspace(lo, hi, int(points))
-    H = hybrid_matrix(linearize(plant, gains, controller, scenario), f, master=master,
-                      slave=slave)
+    band, scale, points = _check_hybrid_args(band, scale, points)
+    lin = linearize(plant, gains, controller, scenario)
+    f = jnp.geomspace(band[0], band[1], points)
+    H = hybrid_matrix(lin, f, master=master, slave=slave)
     w = jnp.broadcast_to(jnp.asarray([[1.0 / scale, 1.0], [1.0, scale]]), H.shape)
     d = H - jnp.broadcast_to(jnp.asarray(IDEAL), H.shape)
     # |d| with a finite gradient where an entry is exactly ideal
     dev = jnp.sqrt(jnp.real(d) ** 2 + jnp.imag(d) ** 2 + 1e-300) * w
-    return jnp.max(dev)
+    return jnp.where(pair_stable(lin), jnp.max(dev), jnp.inf)
+
+
+def _check_hybrid_args(band, scale, points):
+    """``hybrid_deviation``'s band [Hz] (two ascending positive frequencies), scale [N s/m]
+    (a positive number) and points (an int >= 2), checked; returns them as floats and int."""
+    number = lambda v: not isinstance(v, (bool, np.bool_)) and isinstance(v, (int, float, np.number))
+    try:
+        lo, hi = band
+    except (TypeError, ValueError):
+        lo = hi = None
+    if not (number(lo) and number(hi) and np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
+        raise ValueError("hybrid_deviation band must be two ascending positive finite "
+                         f"frequencies (lo, hi) [Hz], got {band!r}")
+    if not (number(scale) and np.isfinite(scale) and scale > 0):
+        raise ValueError(f"hybrid_deviation scale must be a positive number [N s/m], got {scale!r}")
+    if isinstance(points, (bool, np.bool_)) or not isinstance(points, (int, np.integer)) or points < 2:
+        raise ValueError(f"hybrid_deviation points must be an int >= 2, got {points!r}")
+    return (float(lo), float(hi)), float(scale), int(points)

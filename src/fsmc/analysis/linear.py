@@ -329,6 +329,15 @@ class OperatingPoint(NamedTuple):
     hand: object = None
 
 
+def _finite(x) -> bool:
+    """Whether a concrete operating-point entry is all finite numbers (non-numbers pass here
+    and are refused by the shape check that follows)."""
+    try:
+        return bool(np.all(np.isfinite(np.asarray(x, dtype=float))))
+    except (TypeError, ValueError):
+        return True
+
+
 def _is_zero(x) -> bool:
     """Whether ``x`` is concretely all zeros (a traced value counts as non-zero)."""
     if isinstance(x, jax.core.Tracer):
@@ -416,6 +425,11 @@ def linearize(plant: Plant, gains: Gains, controller: Controller = Controller(),
     at = OperatingPoint() if at is None else at
     if not isinstance(at, OperatingPoint):
         raise ValueError(f"at must be a fsmc.analysis.OperatingPoint or None, got {type(at).__name__}")
+    for name in ("q_ref", "qd_ref", "f_dis", "hand"):
+        x = getattr(at, name)
+        if x is not None and not isinstance(x, jax.core.Tracer) and not _finite(x):
+            raise ValueError(f"linearize: the operating point's {name} must be finite, got "
+                             f"{np.asarray(x).tolist()!r}")
     dt = DEFAULT_DT if scenario is None else scenario.dt
     n_sub = 1 if scenario is None else scenario.n_sub
     moving = not _is_zero(at.qd_ref)

@@ -21,10 +21,19 @@ its outputs ``velocity[i]``. With the admittance ``Y`` from ``(F_h, F_e)`` to ``
 `transparency` measures the deviation from ideal entry by entry (H11 and H22 scaled by an
 impedance ``scale`` [N s/m] so that all four are dimensionless) and the transparency band:
 the frequencies from the lowest of the grid up to the first where an entry leaves ``tol``.
+
+H is a steady-state response, so it means something only for a pair whose loop is stable.
+Without its terminations the pair has a free common mode: nothing holds the two axes' common
+position, which puts two poles at z = 1 (computed as 1 + 3e-8 in float32 and 1 + 1e-15 in
+float64 for the shipped pair). `pair_stable` therefore calls the pair stable when no pole lies
+beyond ``1 + tol`` (`STABILITY_TOL`: 1e-4 for float32 matrices, 1e-6 for float64, about
+1 s^-1 and 0.01 s^-1 of growth at a 1e-4 s sample time); an unstable pair has transparency
+band 0 and deviation ``inf`` (`transparency`, `fsmc.analysis.hybrid_deviation`).
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -34,6 +43,26 @@ from fsmc.analysis.frequency import frequency_response
 from fsmc.analysis.linear import LinearModel
 
 IDEAL = np.array([[0.0, 1.0], [-1.0, 0.0]])
+STABILITY_TOL = {"float32": 1e-4, "float64": 1e-6}  # |z| - 1 above which a pole is unstable
+
+
+def _tol(dtype) -> float:
+    return STABILITY_TOL["float64" if np.dtype(dtype) == np.float64 else "float32"]
+
+
+def pair_stable(lin: LinearModel, xp=jnp):
+    """Whether a linearised pair is stable apart from its free common mode: every pole of
+    ``lin.A`` within ``1 + STABILITY_TOL`` of the origin (module docstring). ``xp=np``
+    evaluates it on the host in float64 (a Python bool); the default, in JAX, also works on
+    a batch of models and under ``jit`` (no gradient flows through it)."""
+    tol = _tol(lin.A.dtype)
+    if xp is np:
+        z = np.linalg.eigvals(np.asarray(lin.A, np.float64))
+        return bool(np.max(np.abs(z), initial=0.0) <= 1.0 + tol)
+    import jax
+
+    z = jnp.linalg.eigvals(jax.lax.stop_gradient(lin.A))
+    return jnp.max(jnp.abs(z), axis=-1, initial=0.0) <= 1.0 + tol
 
 
 def _axis(lin: LinearModel, which, what: str) -> str:
@@ -115,8 +144,10 @@ class Transparency(NamedTuple):
     freqs: np.ndarray  # (F,) Hz
     H: np.ndarray  # (F, 2, 2) complex
     deviation: np.ndarray  # (F, 2, 2) |H - ideal|, H11 / scale and H22 * scale
-    band: float  # Hz, the top of the transparency band (0: not transparent at the lowest)
+    band: float  # Hz, the top of the transparency band (0: not transparent at the lowest,
+    #              or an unstable pair)
     max_deviation: float  # the largest scaled deviation of any entry within ``band_limit``
+    #                       (inf for an unstable pair)
 
 
 def transparency(lin: LinearModel, freqs, *, tol: float = 0.1, scale: float = 10.0,
@@ -125,7 +156,8 @@ def transparency(lin: LinearModel, freqs, *, tol: float = 0.1, scale: float = 10
     the model, whatever its precision), its deviation from ideal and the transparency band:
     the top frequency up to which every entry stays within ``tol`` of ideal (``|H11| /
     scale``, ``|H12 - 1|``, ``|H21 + 1|``, ``|H22| scale``, ``scale`` in N s/m). ``max_deviation``: the largest of them up to ``band_limit`` [Hz] (default the whole
-    grid)."""
+    grid). An unstable pair (`pair_stable`) has band 0 and ``max_deviation`` inf, with a
+    warning: its H is the formal frequency response of a loop that has no steady state."""
     f = np.asarray(freqs, dtype=float)
     if f.ndim != 1 or f.size < 1 or not np.all(np.isfinite(f)) or np.any(f <= 0) or np.any(np.diff(f) <= 0):
         raise ValueError("transparency freqs must be positive, finite and ascending [Hz]")
@@ -147,7 +179,14 @@ def transparency(lin: LinearModel, freqs, *, tol: float = 0.1, scale: float = 10
     bad = np.nonzero(~(worst <= tol))[0]
     band = float(f[-1]) if bad.size == 0 else (0.0 if bad[0] == 0 else float(f[bad[0] - 1]))
     within = f <= (f[-1] if band_limit is None else float(band_limit))
-    return Transparency(f, H, dev, band, float(worst[within].max()) if within.any() else float("nan"))
+    max_dev = float(worst[within].max()) if within.any() else float("nan")
+    if not pair_stable(lin, np):
+        z = np.max(np.abs(np.linalg.eigvals(np.asarray(lin.A, np.float64))))
+        warnings.warn(f"transparency: the pair is unstable (a pole at |z| = {z:.6g} > 1 + "
+                      f"{_tol(lin.A.dtype):g}): it has no steady state, so its band is 0 and its "
+                      "deviation inf", RuntimeWarning, stacklevel=2)
+        band, max_dev = 0.0, float("inf")
+    return Transparency(f, H, dev, band, max_dev)
 
 
 def pair_metrics(traj, *, master: int = 0, slave: int = 1, contact_force: float = 0.05) -> dict:
