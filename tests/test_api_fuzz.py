@@ -188,6 +188,13 @@ def test_simulate_names_the_argument_before_compiling(what, value):
     assert np.isfinite(float(out["rms_error"])) or bool(out["diverged"])
 
 
+@pytest.mark.parametrize("value", [[True, True], [True, False], np.array([True, False]),
+                                   [[1.0, 2.0, True]], [np.True_, 2.0]])
+def test_batch_gains_refuses_bools(value):
+    with pytest.raises(ValueError, match=r"batch_gains: C must be numbers, got bools"):
+        fsmc.batch_gains(C=value)
+
+
 def test_sweep_keys_and_batches_are_checked():
     gains = fsmc.batch_gains(C=[10.0, 20.0])
     for bad, match in ((jnp.zeros((2, 2), jnp.float32), "keys"), (jax.random.split(jax.random.key(0), 0), "empty"),

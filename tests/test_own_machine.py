@@ -303,3 +303,60 @@ def test_results_save_and_reload_to_equal_objects(tmp_path):
     (tmp_path / "x.json").write_text('{"format": "other"}')
     with pytest.raises(ValueError, match="no gains found"):
         load_gains(tmp_path / "x.json")
+
+
+def _fields(g):
+    return {f: np.asarray(getattr(g, f)).tolist() for f in g.specs()}
+
+
+def test_a_study_file_gives_its_machines_gains_under_its_table(tmp_path):
+    """`load_gains` of a study is the study's start gains: its machine's gains (here the
+    bilateral pair's and the Stewart platform's, from the catalogue) with the [gains] table
+    applied, not the paper's defaults; a study without a table gives its machine's gains. The
+    same holds for a study named by another study's ``[gains] file``."""
+    pair = fsmc.machines.get("bilateral").gains
+    p = tmp_path / "pair.toml"
+    p.write_text('[machine]\nname = "bilateral"\n[gains]\nC = [300.0, 300.0]\nK_f = [0.0, 4.0]\n')
+    assert _fields(load_gains(p)) == _fields(pair.replace(C=[300.0, 300.0], K_f=[0.0, 4.0]))
+    (tmp_path / "bare.toml").write_text('[machine]\nname = "stewart"\n')
+    assert _fields(load_gains(tmp_path / "bare.toml")) == _fields(fsmc.machines.get("stewart").gains)
+    (tmp_path / "on_top.toml").write_text('[machine]\nname = "bilateral"\n'
+                                          '[gains]\nfile = "pair.toml"\nD = 700.0\n')
+    assert _fields(load_gains(tmp_path / "on_top.toml")) == _fields(
+        pair.replace(C=[300.0, 300.0], K_f=[0.0, 4.0], D=[700.0, 700.0]))
+
+
+def test_gains_files_in_a_cycle_or_without_gains_are_refused(tmp_path):
+    (tmp_path / "self.toml").write_text('[gains]\nfile = "self.toml"\nC = 40.0\n')
+    with pytest.raises(ValueError, match=r"self.toml: the gains files refer to each other in a cycle"):
+        load_gains(tmp_path / "self.toml")
+    (tmp_path / "a.toml").write_text('file = "b.toml"\n')
+    (tmp_path / "b.toml").write_text('file = "a.toml"\nC = 40.0\n')
+    with pytest.raises(ValueError, match=r"in a cycle \(.*a.toml -> .*b.toml -> .*a.toml\)"):
+        load_gains(tmp_path / "a.toml")
+    (tmp_path / "st.toml").write_text('[machine]\nname = "paper"\n[gains]\nfile = "st.toml"\n')
+    with pytest.raises(ValueError, match=r"in a cycle"):
+        fstudy.load(tmp_path / "st.toml")
+    (tmp_path / "empty.toml").write_text("")
+    (tmp_path / "empty.json").write_text("{}")
+    with pytest.raises(ValueError, match=r"empty.toml: no gains in the file"):
+        load_gains(tmp_path / "empty.toml")
+    with pytest.raises(ValueError, match=r"empty.json: no gains found"):
+        load_gains(tmp_path / "empty.json")
+    (tmp_path / "old.json").write_text('{"format": "fsmc.TuneResult/1", "gains": {"C": [1, 1, 1]}}')
+    with pytest.raises(ValueError, match=r"format 'fsmc.TuneResult/1' is not one this version reads"):
+        load_gains(tmp_path / "old.json")
+
+
+def test_analyze_reads_a_saved_result_as_one_set_named_after_the_file(tmp_path):
+    from fsmc.app import analyze
+
+    res = TuneResult(gains=fsmc.paper_gains(C=41.0), history=np.array([1.0]),
+                     history_simulations=np.array([10]), gains_history={},
+                     holdout_before={"rms_error": 2.0}, holdout_after={"rms_error": 1.0},
+                     simulations=10, params=("C",), selected=(), stages=[], warnings=())
+    sets = analyze.load_gains(res.save(tmp_path / "tuned.json"), 3)
+    assert list(sets) == ["tuned"] and _fields(sets["tuned"]) == _fields(res.gains)
+    (tmp_path / "pair.toml").write_text('[machine]\nname = "bilateral"\n')
+    with pytest.raises(ValueError, match=r"the gains have n = 2 coordinates but the plant has n = 3"):
+        analyze.load_gains(tmp_path / "pair.toml", 3)

@@ -101,6 +101,21 @@ def test_baselines_report_on_the_same_held_out_keys():
         fsmc.baseline("bogus", PLANT, GAINS, SC)
 
 
+@pytest.mark.parametrize("method, first", [("random", 2), ("cmaes", None), ("tpe", 2)])
+def test_a_baseline_refuses_a_budget_below_its_first_evaluation(method, first):
+    """Each baseline spends within its budget: a budget below one evaluation (one point or one
+    CMA-ES generation of the ensemble's 2 members) is refused, never overspent or spent on
+    nothing; a bad seed is named."""
+    from fsmc.tuning.baselines import POPSIZE
+
+    first = first or POPSIZE * TINY["ensemble"]
+    with pytest.raises(ValueError, match=rf"simulations={first - 1} is too small .* give at least {first}"):
+        fsmc.baseline(method, PLANT, GAINS, SC, simulations=first - 1, **TINY)
+    for seed in (True, -1, 1.5):
+        with pytest.raises(ValueError, match=r"seed must be an int >= 0, got"):
+            fsmc.baseline(method, PLANT, GAINS, SC, simulations=first, seed=seed, **TINY)
+
+
 def test_held_out_score_is_fsmc_evaluate_on_the_users_keys_and_plant():
     keys = jax.random.split(jax.random.key(9), 3)
     plant = PLANT.replace(mass=PLANT.mass * 1.2)

@@ -82,14 +82,37 @@ def _labelled(controllers) -> dict[str, Controller]:
     return out
 
 
+def _format_of(path: Path):
+    """The ``"format"`` of a JSON file the package wrote (a saved result or gains), else None."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return data.get("format") if isinstance(data, Mapping) else None
+
+
 def load_gains(path, n: int = 3) -> dict[str, Gains]:
-    """Gain sets of n coordinates from a JSON file: ``{"gains": {field: [n values], ...}}``
+    """Gain sets of n coordinates: one set from a study or gains TOML or a file saved by
+    `fsmc.TuneResult.save` or `fsmc.save_gains` (`fsmc.load_gains`, named after the file); or
+    from a JSON file ``{"gains": {field: [n values], ...}}``
     (one set, named after the file; a number stands for n equal values), or the
     ``result.json`` of ``fsmc tune``, whose ``"gains"`` maps set names (``paper``,
     ``random_search``, ``tuned``) to such mappings. Missing fields take the default values
     (`fsmc.Gains.create`, the paper's); an unknown field or a bad value is a `ValueError`
     naming it."""
     path = Path(path)
+    if path.suffix.lower() == ".toml" or _format_of(path):
+        # a study or gains TOML, a saved TuneResult or gains file: one set (`fsmc.load_gains`)
+        from fsmc.tuning.result import load_gains as load_one
+
+        try:
+            g = load_one(path)
+        except ValueError as err:
+            raise ValueError(f"--gains {err}") from None
+        if g.n != n:
+            raise ValueError(f"--gains {path}: the gains have n = {g.n} coordinates but the "
+                             f"plant has n = {n} axes")
+        return {path.stem: g}
     try:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as err:
@@ -275,7 +298,8 @@ def add_parser(subparsers) -> None:
                    help="a study (TOML) whose plant and start gains to analyse (with --plant "
                    "study, the default when a study is given)")
     p.add_argument("--gains", default=None, metavar="FILE",
-                   help="JSON file with a 'gains' mapping {field: [n values]}, or a tune job's "
+                   help="gains file: a study or gains TOML, a saved result or gains JSON, a "
+                   "JSON file with a 'gains' mapping {field: [n values]}, or a tune job's "
                    "result.json (its paper, random_search and tuned sets); default: the paper "
                    "gains and C 400, D 600, g 2200 and 2000")
     p.add_argument("--out", type=out_dir, default=DEFAULT_OUT, metavar="DIR",

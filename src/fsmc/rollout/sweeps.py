@@ -26,6 +26,15 @@ from fsmc.rollout.sharding import batch_mesh, fetch, padded_rows, put_rows, rows
 from fsmc.rollout.validate import check_inputs, check_keys
 
 
+def _has_bool(v) -> bool:
+    """Whether ``v`` (an array or nested lists) holds a bool, which is not a gain."""
+    if isinstance(v, (bool, np.bool_)):
+        return True
+    if isinstance(v, (list, tuple)):
+        return any(_has_bool(x) for x in v)
+    return getattr(v, "dtype", None) == np.bool_
+
+
 def batch_gains(base: Gains | None = None, **axes) -> Gains:
     """A gains batch from ``base`` (default the paper gains) with the named fields varied
     together.
@@ -45,6 +54,8 @@ def batch_gains(base: Gains | None = None, **axes) -> Gains:
         raise ValueError(f"batch_gains: Gains has no field {unknown[0]!r}; fields: {sorted(FIELDS)}")
     n = base.n
     for k, v in axes.items():
+        if _has_bool(v):
+            raise ValueError(f"batch_gains: {k} must be numbers, got bools {v!r}")
         shape = np.shape(v)
         if len(shape) not in (1, 2) or shape[0] < 1 or (len(shape) == 2 and shape[1] != n):
             raise ValueError(f"batch_gains: {k} must be a (B,) or (B, {n}) array with B >= 1 "

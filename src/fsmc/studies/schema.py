@@ -409,7 +409,7 @@ def scenario_table(name: str, data: dict, plant: Plant, controller: Controller,
     dt = number(w("dt"), data.get("dt", 1e-4), lo=0.0, lo_open=True)
     horizon = number(w("horizon"), data.get("horizon", 1.0), lo=0.0, lo_open=True)
     try:
-        n = whole_samples(f"{w('horizon')} =", horizon, dt, minimum=3)
+        n = whole_samples(f"{w('horizon')}", horizon, dt, minimum=3)
     except ValueError as err:
         raise ValueError(f"{err} (scenario.dt)") from None
     n_sub = data.get("n_sub", 1)

@@ -64,6 +64,8 @@ def baseline(method: str, plant, gains0, scenario, *, simulations: int = search.
     ``wall_time_s``: also start no generation or trial once that many seconds have passed
     since the call (the held-out scoring follows), for comparisons at equal wall time."""
     (method,) = check_methods([method])
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be an int >= 0, got {seed!r}")
     over = search.deadline(wall_time_s)
     if BASELINES[method].run is None:  # random search has its own driver
         return search.random_search(plant, gains0, scenario, controller=controller, params=params,
@@ -76,8 +78,14 @@ def baseline(method: str, plant, gains0, scenario, *, simulations: int = search.
     P, key, hold = search.setup(plant, gains0, scenario, controller, environment, params,
                                 objective, weights, risk, ensemble, plant_spread, key, holdout,
                                 holdout_plant, constraints=constraints)
+    first = {"cmaes": POPSIZE, "tpe": 1}.get(method, 1) * P.ensemble  # its first evaluation
+    if simulations < first:
+        raise ValueError(f"simulations={simulations} is too small for the {method} baseline's "
+                         f"first evaluation ({first} simulations: "
+                         + (f"{POPSIZE} gain sets x " if method == "cmaes" else "")
+                         + f"{P.ensemble} members); give at least {first}")
     keys, trace = search.KeyStream(key), search.Trace(P, None)
-    u = BASELINES[method].run(P, keys, simulations, trace, seed, over)
+    u = BASELINES[method].run(P, keys, simulations, trace, int(seed), over)
     warn = search.finish_warnings(trace, f"the {method} baseline")
     return search.make_result(P, u, np.full(P.d, 0.5), (method,), trace, hold, holdout_plant,
                           [dict(stage=method, simulations=P.simulations)], warn)

@@ -1,6 +1,6 @@
 """The outcome of a tuning run, and gains files: save and load them.
 
-`TuneResult.save(path)` writes JSON (``"format": "fsmc.TuneResult/1"``, arrays as lists,
+`TuneResult.save(path)` writes JSON (``"format": "fsmc.TuneResult/2"``, arrays as lists,
 gains as ``{field: [n values]}``); `load_result` reads it back to an equal object.
 `load_gains` reads gains from any file the project writes or reads: a saved result, the
 ``result.json`` of ``fsmc tune``, a study or gains TOML (its ``[gains]`` table), or a JSON or
@@ -14,6 +14,7 @@ Example:
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import json
 import math
@@ -204,10 +205,30 @@ def gains_from_mapping(mapping, where: str = "gains", n: int | None = None) -> G
     return gains
 
 
+_LOADING: contextvars.ContextVar[tuple[Path, ...]] = contextvars.ContextVar("fsmc_gains_files",
+                                                                         default=())
+
+
 def load_gains(path) -> Gains:
     """Gains from a saved result, a ``fsmc tune`` result.json, a study or gains TOML, or a
-    mapping file (module docstring)."""
+    mapping file (module docstring). A study's gains are its machine's start gains with its
+    ``[gains]`` table applied (what ``fsmc tune`` starts from); a TOML of only gain fields or
+    only a ``[gains]`` table is a gains file of the paper's machine. A file whose gains refer
+    back to itself (``file = ...``) and a file with no gains are errors naming it."""
     path = Path(path)
+    chain = _LOADING.get()
+    here = path.resolve()
+    if here in chain:
+        raise ValueError(f"{path}: the gains files refer to each other in a cycle "
+                         f"({' -> '.join(str(p) for p in chain + (here,))})")
+    token = _LOADING.set(chain + (here,))
+    try:
+        return _load_gains(path)
+    finally:
+        _LOADING.reset(token)
+
+
+def _load_gains(path: Path) -> Gains:
     if path.suffix.lower() == ".toml":
         if not path.is_file():
             raise ValueError(f"{str(path)!r} does not exist or is not a file")
@@ -215,9 +236,18 @@ def load_gains(path) -> Gains:
             data = tomllib.loads(path.read_text(encoding="utf-8"))
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
             raise ValueError(f"{path}: not a valid TOML file ({err})") from None
+        if set(data) - set(DEFAULTS) - {"gains", "file"}:
+            # a study: its machine's gains under its [gains] table (fsmc.studies reads it;
+            # imported here only for such a file)
+            from fsmc.studies import study as fstudy
+
+            return fstudy.load(path).gains0()
         table = data.get("gains", data)
         if not isinstance(table, dict):
             raise ValueError(f"{path}: [gains] must be a table")
+        if not table:
+            raise ValueError(f"{path}: no gains in the file (give gain fields such as C = 30.0, "
+                             "or a [gains] table)")
         if "file" in table:  # a gains table on top of another file's gains
             table = dict(table)
             base = load_gains(path.parent / str(table.pop("file")))
@@ -228,9 +258,13 @@ def load_gains(path) -> Gains:
         return load_result(path).gains
     if isinstance(data, dict) and data.get("format") == GAINS_FORMAT:
         return gains_from_mapping(data.get("gains"), f"{path}: gains")
+    if isinstance(data, dict) and isinstance(data.get("format"), str) and (
+            data["format"].startswith(("fsmc.TuneResult/", "fsmc.Gains/"))):
+        raise ValueError(f"{path}: format {data['format']!r} is not one this version reads "
+                         f"({FORMAT!r}, {GAINS_FORMAT!r})")
     if isinstance(data, dict) and isinstance(data.get("gains"), dict) and "tuned" in data["gains"]:
         return gains_from_mapping(data["gains"]["tuned"], f"{path}: gains.tuned")
-    if isinstance(data, dict) and set(data) <= set(DEFAULTS):
+    if isinstance(data, dict) and data and set(data) <= set(DEFAULTS):
         return gains_from_mapping(data, str(path))
     raise ValueError(f"{path}: no gains found (expected a saved TuneResult, a fsmc tune "
                      "result.json, a [gains] table or a mapping of gain fields)")

@@ -311,7 +311,11 @@ def random_search(plant: Plant, gains0: Gains, scenario: Scenario, *,
     P, key, hold = setup(plant, gains0, scenario, controller, environment, params, objective,
                          weights, risk, ensemble, plant_spread, key, holdout, holdout_plant,
                          constraints=constraints)
-    n = max(1, simulations // ensemble)
+    if simulations < ensemble:
+        raise ValueError(f"simulations={simulations} is too small for random search's first "
+                         f"point ({ensemble} simulations: one point x {ensemble} members); give "
+                         f"at least {ensemble}")
+    n = simulations // ensemble
     seed = int(np.asarray(jax.random.key_data(jax.random.fold_in(key, 7))).ravel()[-1])
     rng = np.random.default_rng(seed)  # drawn batch by batch: the same points as all at once
     keys = member_keys(training_stream(key), -1, ensemble)
