@@ -3,7 +3,8 @@
 `TuneResult.save(path)` writes JSON (``"format": "fsmc.TuneResult/2"``, arrays as lists,
 gains as ``{field: [n values]}``); `load_result` reads it back to an equal object.
 `load_gains` reads gains from any file the project writes or reads: a saved result, the
-``result.json`` of ``fsmc tune``, a study or gains TOML (its ``[gains]`` table), or a JSON or
+``result.json`` of ``fsmc tune``, a study (its machine's start gains under its ``[gains]``
+table, what ``fsmc tune`` starts from), a gains TOML (a ``[gains]`` table only), or a JSON or
 TOML mapping ``{field: number or [n numbers]}``.
 
 Example:
