@@ -100,6 +100,11 @@ def test_float32_transparency_band_agrees_with_float64():
             with jax.enable_x64(x64):
                 lin = fsmc.linearize(pair.plant, gains, pair.controller())
                 out[gname, x64] = fsmc.analysis.transparency(lin, freqs)
+                # the free common mode's two poles at z = 1 are not read as an instability,
+                # on the host and in JAX (the criterion the tuner uses)
+                assert fsmc.analysis.pair_stable(lin, np) and bool(fsmc.analysis.pair_stable(lin))
+                assert np.isfinite(float(fsmc.analysis.hybrid_deviation(
+                    pair.plant, gains, pair.controller())))
         lo, hi = out[gname, False], out[gname, True]
         assert lo.band == hi.band > 0.1, (gname, lo.band, hi.band)
         np.testing.assert_allclose(lo.max_deviation, hi.max_deviation, rtol=1e-4)

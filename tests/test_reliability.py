@@ -476,3 +476,35 @@ def test_compile_cache_that_is_a_file_is_refused(tmp_path, capsys, monkeypatch, 
                      capsys, monkeypatch)
     assert code == 2 and "compile cache" in err and "afile" in err and "not a folder" in err
     assert not (tmp_path / "o").exists()
+
+
+def test_the_benchmark_takes_no_compile_cache_and_a_home_folder_is_expanded(tmp_path, monkeypatch):
+    """`fsmc bench` times compilation, so it has no --compile-cache (and ignores
+    FSMC_COMPILE_CACHE); ``~`` in a cache folder is the home folder, not a folder named ~."""
+    from fsmc.app import cli
+    from fsmc.devices import use_compile_cache
+
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["bench", "--compile-cache", str(tmp_path)])
+    monkeypatch.setenv("FSMC_COMPILE_CACHE", str(tmp_path / "c"))
+    assert not hasattr(cli.build_parser().parse_args(["bench", "--quick"]), "compile_cache")
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    prior = jax.config.jax_compilation_cache_dir
+    try:
+        assert use_compile_cache("~/cache") == str(tmp_path / "cache")
+        assert (tmp_path / "cache").is_dir() and not (tmp_path / "~").exists()
+    finally:
+        jax.config.update("jax_compilation_cache_dir", prior)
+
+
+def test_the_tuner_benchmark_refuses_a_budget_below_a_baselines_first_evaluation():
+    from fsmc.app import tuner_bench
+    from fsmc.studies import study as fstudy
+
+    loaded = {"paper": fstudy.load(tuner_bench.study_path("paper"))}
+    ens = loaded["paper"].values["tune"]["ensemble"]
+    with pytest.raises(ValueError, match=rf"--budgets 10 is too small for the cmaes baseline's "
+                                         rf"first evaluation on study 'paper' \(ensemble {ens}\)"):
+        tuner_bench.check_budgets(loaded, [10, 2000], ("tuned", "cmaes"))
+    tuner_bench.check_budgets(loaded, [2000], ("tuned", "cmaes", "tpe", "random"))

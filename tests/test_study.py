@@ -69,6 +69,9 @@ def test_overrides_apply_and_build_the_run():
     ({"tune": {"params": ["C", "C"]}}, "tune.params has duplicates"),
     ({"tune": {"params": ["Gamma"]}}, "cannot be tuned in log space"),
     ({"tune": {"weights": [True]}}, "tune.weights"),
+    ({"tune": {"simulations": 40, "ensemble": 8, "baselines": ["cmaes"]}},
+     r"tune.simulations = 40 is too small for the cmaes baseline's first evaluation with "
+     r"tune.ensemble = 8; give at least 64"),
 ])
 def test_bad_studies_are_rejected_by_name(data, match):
     with pytest.raises(ValueError, match=match):

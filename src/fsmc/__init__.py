@@ -40,6 +40,7 @@ from fsmc.tuning.baselines import baseline
 from fsmc.tuning.pareto import ParetoFront, tune_pareto
 from fsmc.tuning.result import TuneResult, load_gains, load_result, save_gains
 from fsmc.identification.identify import Identification, identify
+from fsmc.studies import study as _study  # noqa: F401 (lets load_gains read a study)
 
 from fsmc._version import __version__  # noqa: E402
 

@@ -44,18 +44,21 @@ def use_all_cpu_cores() -> int:
 def use_compile_cache(folder) -> str:
     """Keep every compiled program in ``folder`` (JAX's persistent compilation cache), so that
     a later process with the same programs reads them back instead of compiling them again:
-    a study rerun with other values (gains, plant, scenario signals, seeds are traced
-    arguments) compiles nothing it compiled before. Call it before the first computation;
-    the folder is created if missing. Returns its absolute path.
+    a study run again with other gain values, plant parameters of the same kind or another
+    seed (traced arguments) compiles nothing it compiled before; other shapes (horizon,
+    ensemble, number of axes, real-axis dynamics) compile their programs once more. Call it
+    before the first computation; the folder (``~`` expanded) is created if missing. Returns
+    its absolute path.
 
     Entries are keyed by the program, the jaxlib version and the compiler flags, so a stale
-    entry is never used, only missed. `use_all_cpu_cores` sets one XLA intra-op thread, the
-    setting under which writing entries has been seen safe on jaxlib 0.10.2 (README "Known
-    issues"); fsmc's commands call both (``--compile-cache DIR`` or ``FSMC_COMPILE_CACHE``).
+    entry is never used, only missed. Write entries with one XLA intra-op thread (``NPROC=1``,
+    as `use_all_cpu_cores` sets), the setting under which writing them has been seen safe on
+    jaxlib 0.10.2 (README "Known issues"); fsmc's commands do (``--compile-cache DIR`` or
+    ``FSMC_COMPILE_CACHE``; not ``fsmc bench``, which times compilation).
     """
     import jax
 
-    path = os.path.abspath(os.fspath(folder))
+    path = os.path.abspath(os.path.expanduser(os.fspath(folder)))
     if os.path.exists(path) and not os.path.isdir(path):
         raise ValueError(f"compile cache {folder!r} is not a folder")
     try:

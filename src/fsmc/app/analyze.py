@@ -88,7 +88,8 @@ def _format_of(path: Path):
         data = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    return data.get("format") if isinstance(data, Mapping) else None
+    f = data.get("format") if isinstance(data, Mapping) else None
+    return f if isinstance(f, str) and f.startswith("fsmc.") else None
 
 
 def load_gains(path, n: int = 3) -> dict[str, Gains]:

@@ -254,7 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
     for add in SUBCOMMANDS:
         add(subparsers)
     for name, sub in subparsers.choices.items():
-        if name != "machines":  # every command that compiles
+        # every command that compiles, but the benchmark, which times compilation itself
+        if name not in ("machines", "bench"):
             sub.add_argument(
                 "--compile-cache", default=os.environ.get("FSMC_COMPILE_CACHE") or None,
                 metavar="DIR", help="keep compiled programs in DIR and reuse them in later "
@@ -270,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "compile_cache", None):
         from fsmc.devices import use_compile_cache
 
-        use_all_cpu_cores()  # one intra-op thread before the cache writes anything
+        os.environ.setdefault("NPROC", "1")  # one intra-op thread before the cache writes
         try:
             use_compile_cache(args.compile_cache)
         except ValueError as err:

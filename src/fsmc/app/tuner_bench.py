@@ -31,6 +31,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from fsmc.tuning.baselines import first_evaluation
+
 BENCH_DIR = Path(__file__).resolve().parents[1] / "studies" / "bench"
 STUDIES = ("paper", "q20_mm30_robot", "ideal_mm10", "q10_previous_mm30")
 HIGHDIM = ("contact24",)
@@ -171,7 +173,8 @@ def equal_time(studies, budget: int, seeds: int, methods=("tuned", "cmaes", "tpe
                unit="run", disable=not progress)
     for s, st in loaded.items():
         for m in methods:  # compile every program these runs use
-            run_method(st, m, budget if m == "tuned" else max(1, budget // 4), 10_000, holdout)
+            warm = max(first_evaluation(m, st.values["tune"]["ensemble"]), budget // 4)
+            run_method(st, m, budget if m == "tuned" else warm, 10_000, holdout)
             bar.update(1)
         for seed in range(seeds):
             res, wall, _ = run_method(st, "tuned", budget, seed, holdout)
@@ -309,6 +312,20 @@ def plot_convergence(runs: list[dict]):
     return fig
 
 
+def check_budgets(loaded: dict, budgets, methods) -> None:
+    """Every budget covers every baseline's first evaluation on every study (before any run)."""
+    for s, st in loaded.items():
+        ens = st.values["tune"]["ensemble"]
+        for m in methods:
+            if m == "tuned":
+                continue
+            need = first_evaluation(m, ens)
+            low = [b for b in budgets if b < need]
+            if low:
+                raise ValueError(f"--budgets {low[0]} is too small for the {m} baseline's first "
+                                 f"evaluation on study {s!r} (ensemble {ens}): give at least {need}")
+
+
 def run(studies, budgets, seeds: int, methods, out=None, progress: bool = True,
         holdout: int = HOLDOUT, first_seed: int = 0) -> dict:
     """Every method on every study and budget for the seeds ``first_seed ..
@@ -319,6 +336,7 @@ def run(studies, budgets, seeds: int, methods, out=None, progress: bool = True,
 
     check_methods([m for m in methods if m != "tuned"])
     loaded = {s: fstudy.load(study_path(s)) for s in studies}
+    check_budgets(loaded, budgets, methods)
     runs = []
     total = len(studies) * len(budgets) * seeds * len(methods)
     from tqdm.auto import tqdm

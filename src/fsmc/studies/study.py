@@ -271,6 +271,13 @@ def from_dict(data: dict, name: str = "study", base: Path | None = None, **overr
         raise ValueError(f"{name}: tune.simulations = {t['simulations']} is too small for one "
                          f"generation of the tuner's global stage with tune.ensemble = "
                          f"{t['ensemble']}; give at least {need}")
+    from fsmc.tuning.baselines import first_evaluation
+
+    for m in (t["baselines"] if isinstance(t["baselines"], list) else []):
+        if isinstance(m, str) and t["simulations"] < first_evaluation(m, t["ensemble"]):
+            raise ValueError(f"{name}: tune.simulations = {t['simulations']} is too small for the "
+                             f"{m} baseline's first evaluation with tune.ensemble = "
+                             f"{t['ensemble']}; give at least {first_evaluation(m, t['ensemble'])}")
     from fsmc.tuning import constraints as cons
 
     try:
@@ -421,3 +428,9 @@ def load(path: str | Path | None = None, **overrides) -> Study:
     except tomllib.TOMLDecodeError as err:
         raise ValueError(f"study {path}: not valid TOML ({err})") from None
     return from_dict(data, name=str(path), base=path.parent, **overrides)
+
+
+# `fsmc.load_gains` of a study file: its start gains (the tuning layer reads no study itself)
+from fsmc.tuning.result import register_study_reader  # noqa: E402
+
+register_study_reader(SYSTEM_TABLES + tuple(SCHEMA), lambda path: load(path).gains0())

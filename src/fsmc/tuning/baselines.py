@@ -78,7 +78,7 @@ def baseline(method: str, plant, gains0, scenario, *, simulations: int = search.
     P, key, hold = search.setup(plant, gains0, scenario, controller, environment, params,
                                 objective, weights, risk, ensemble, plant_spread, key, holdout,
                                 holdout_plant, constraints=constraints)
-    first = {"cmaes": POPSIZE, "tpe": 1}.get(method, 1) * P.ensemble  # its first evaluation
+    first = first_evaluation(method, P.ensemble)
     if simulations < first:
         raise ValueError(f"simulations={simulations} is too small for the {method} baseline's "
                          f"first evaluation ({first} simulations: "
@@ -89,6 +89,12 @@ def baseline(method: str, plant, gains0, scenario, *, simulations: int = search.
     warn = search.finish_warnings(trace, f"the {method} baseline")
     return search.make_result(P, u, np.full(P.d, 0.5), (method,), trace, hold, holdout_plant,
                           [dict(stage=method, simulations=P.simulations)], warn)
+
+
+def first_evaluation(method: str, ensemble: int) -> int:
+    """The simulations of a baseline's first evaluation, the least budget it accepts: one
+    CMA-ES generation (`POPSIZE` gain sets) or one point (random search, TPE) of the ensemble."""
+    return (POPSIZE if method == "cmaes" else 1) * int(ensemble)
 
 
 def _cmaes(P, keys, budget, trace, seed, over=lambda: False):

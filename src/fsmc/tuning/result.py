@@ -206,6 +206,17 @@ def gains_from_mapping(mapping, where: str = "gains", n: int | None = None) -> G
     return gains
 
 
+_STUDY_READER = None  # (a study's own tables, path -> its start gains): `register_study_reader`
+
+
+def register_study_reader(tables, read) -> None:
+    """Let `load_gains` read a study: a TOML holding any of ``tables`` (other than [gains]) is
+    a study, and ``read(path)`` gives its start gains. `fsmc.studies` registers itself when
+    it is imported (``import fsmc`` imports it), so this layer needs no import of that one."""
+    global _STUDY_READER
+    _STUDY_READER = (frozenset(tables) - {"gains"}, read)
+
+
 _LOADING: contextvars.ContextVar[tuple[Path, ...]] = contextvars.ContextVar("fsmc_gains_files",
                                                                          default=())
 
@@ -218,7 +229,10 @@ def load_gains(path) -> Gains:
     back to itself (``file = ...``) and a file with no gains are errors naming it."""
     path = Path(path)
     chain = _LOADING.get()
-    here = path.resolve()
+    try:
+        here = path.resolve()
+    except (OSError, RuntimeError) as err:
+        raise ValueError(f"{path}: cannot be resolved ({err})") from None
     if here in chain:
         raise ValueError(f"{path}: the gains files refer to each other in a cycle "
                          f"({' -> '.join(str(p) for p in chain + (here,))})")
@@ -237,12 +251,9 @@ def _load_gains(path: Path) -> Gains:
             data = tomllib.loads(path.read_text(encoding="utf-8"))
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
             raise ValueError(f"{path}: not a valid TOML file ({err})") from None
-        if set(data) - set(DEFAULTS) - {"gains", "file"}:
-            # a study: its machine's gains under its [gains] table (fsmc.studies reads it;
-            # imported here only for such a file)
-            from fsmc.studies import study as fstudy
-
-            return fstudy.load(path).gains0()
+        if _STUDY_READER is not None and set(data) & _STUDY_READER[0]:
+            # a study: its machine's gains under its [gains] table, read by `fsmc.studies`
+            return _STUDY_READER[1](path)
         table = data.get("gains", data)
         if not isinstance(table, dict):
             raise ValueError(f"{path}: [gains] must be a table")
