@@ -358,5 +358,5 @@ def test_analyze_reads_a_saved_result_as_one_set_named_after_the_file(tmp_path):
     sets = analyze.load_gains(res.save(tmp_path / "tuned.json"), 3)
     assert list(sets) == ["tuned"] and _fields(sets["tuned"]) == _fields(res.gains)
     (tmp_path / "pair.toml").write_text('[machine]\nname = "bilateral"\n')
-    with pytest.raises(ValueError, match=r"the gains have n = 2 coordinates but the plant has n = 3"):
+    with pytest.raises(ValueError, match=r"pair.toml: the gains have n = 2 coordinates but the machine has n = 3 axes"):
         analyze.load_gains(tmp_path / "pair.toml", 3)

@@ -36,6 +36,7 @@ from __future__ import annotations
 import warnings
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -50,6 +51,11 @@ def _tol(dtype) -> float:
     return STABILITY_TOL["float64" if np.dtype(dtype) == np.float64 else "float32"]
 
 
+def _largest_pole(lin: LinearModel) -> float:
+    """max |z| of one model's poles, on the host in float64."""
+    return float(np.max(np.abs(np.linalg.eigvals(np.asarray(lin.A, np.float64))), initial=0.0))
+
+
 def pair_stable(lin: LinearModel, xp=jnp):
     """Whether a linearised pair is stable apart from its free common mode: every pole of
     ``lin.A`` within ``1 + STABILITY_TOL`` of the origin (module docstring). ``xp=np``
@@ -57,10 +63,7 @@ def pair_stable(lin: LinearModel, xp=jnp):
     a batch of models and under ``jit`` (no gradient flows through it)."""
     tol = _tol(lin.A.dtype)
     if xp is np:
-        z = np.linalg.eigvals(np.asarray(lin.A, np.float64))
-        return bool(np.max(np.abs(z), initial=0.0) <= 1.0 + tol)
-    import jax
-
+        return _largest_pole(lin) <= 1.0 + tol
     z = jnp.linalg.eigvals(jax.lax.stop_gradient(lin.A))
     return jnp.max(jnp.abs(z), axis=-1, initial=0.0) <= 1.0 + tol
 
@@ -180,8 +183,8 @@ def transparency(lin: LinearModel, freqs, *, tol: float = 0.1, scale: float = 10
     band = float(f[-1]) if bad.size == 0 else (0.0 if bad[0] == 0 else float(f[bad[0] - 1]))
     within = f <= (f[-1] if band_limit is None else float(band_limit))
     max_dev = float(worst[within].max()) if within.any() else float("nan")
-    if not pair_stable(lin, np):
-        z = np.max(np.abs(np.linalg.eigvals(np.asarray(lin.A, np.float64))))
+    z = _largest_pole(lin)
+    if not z <= 1.0 + _tol(lin.A.dtype):  # `pair_stable`'s test, z kept for the warning
         warnings.warn(f"transparency: the pair is unstable (a pole at |z| = {z:.6g} > 1 + "
                       f"{_tol(lin.A.dtype):g}): it has no steady state, so its band is 0 and its "
                       "deviation inf", RuntimeWarning, stacklevel=2)

@@ -107,13 +107,9 @@ def load_gains(path, n: int = 3) -> dict[str, Gains]:
         from fsmc.tuning.result import load_gains as load_one
 
         try:
-            g = load_one(path)
+            return {path.stem: load_one(path, n)}
         except ValueError as err:
             raise ValueError(f"--gains {err}") from None
-        if g.n != n:
-            raise ValueError(f"--gains {path}: the gains have n = {g.n} coordinates but the "
-                             f"plant has n = {n} axes")
-        return {path.stem: g}
     try:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as err:

@@ -550,12 +550,9 @@ def gains_table(name: str, data: dict, base: Path, gains: Gains) -> Gains:
 
         p = _path(_where(name, "gains", "file"), data.pop("file"), base)
         try:
-            gains = load_gains(p)
+            gains = load_gains(p, n)
         except ValueError as err:
             raise ValueError(f"{_where(name, 'gains', 'file')}: {err}") from None
-        if gains.n != n:
-            raise ValueError(f"{_where(name, 'gains', 'file')}: the gains have n = {gains.n} "
-                             f"coordinates but the machine has n = {n} axes")
     specs = Gains.specs()
     fields = {k: per_axis(_where(name, "gains", k), v, n, **GAIN_BOUNDS[specs[k].rule])
               for k, v in data.items()}

@@ -271,13 +271,6 @@ def from_dict(data: dict, name: str = "study", base: Path | None = None, **overr
         raise ValueError(f"{name}: tune.simulations = {t['simulations']} is too small for one "
                          f"generation of the tuner's global stage with tune.ensemble = "
                          f"{t['ensemble']}; give at least {need}")
-    from fsmc.tuning.baselines import first_evaluation
-
-    for m in (t["baselines"] if isinstance(t["baselines"], list) else []):
-        if isinstance(m, str) and t["simulations"] < first_evaluation(m, t["ensemble"]):
-            raise ValueError(f"{name}: tune.simulations = {t['simulations']} is too small for the "
-                             f"{m} baseline's first evaluation with tune.ensemble = "
-                             f"{t['ensemble']}; give at least {first_evaluation(m, t['ensemble'])}")
     from fsmc.tuning import constraints as cons
 
     try:
@@ -287,9 +280,16 @@ def from_dict(data: dict, name: str = "study", base: Path | None = None, **overr
     if t["estimator"] not in ESTIMATORS:
         raise ValueError(f"{name}: tune.estimator must be one of {ESTIMATORS}, got {t['estimator']!r}")
     try:
-        check_methods(t["baselines"])
+        methods = check_methods(t["baselines"])
     except ValueError as err:
         raise ValueError(f"{name}: tune.baselines: {err}") from None
+    from fsmc.tuning.baselines import first_evaluation
+
+    for m in methods:
+        if t["simulations"] < first_evaluation(m, t["ensemble"]):
+            raise ValueError(f"{name}: tune.simulations = {t['simulations']} is too small for the "
+                             f"{m} baseline's first evaluation with tune.ensemble = "
+                             f"{t['ensemble']}; give at least {first_evaluation(m, t['ensemble'])}")
     for w in t["weights"] or ():
         if isinstance(w, float) and not math.isfinite(w) or abs(w) > INT_MAX:
             raise ValueError(f"{name}: tune.weights must be finite numbers, got {t['weights']!r}")

@@ -221,12 +221,13 @@ _LOADING: contextvars.ContextVar[tuple[Path, ...]] = contextvars.ContextVar("fsm
                                                                          default=())
 
 
-def load_gains(path) -> Gains:
+def load_gains(path, n: int | None = None) -> Gains:
     """Gains from a saved result, a ``fsmc tune`` result.json, a study or gains TOML, or a
     mapping file (module docstring). A study's gains are its machine's start gains with its
     ``[gains]`` table applied (what ``fsmc tune`` starts from); a TOML of only gain fields or
     only a ``[gains]`` table is a gains file of the paper's machine. A file whose gains refer
-    back to itself (``file = ...``) and a file with no gains are errors naming it."""
+    back to itself (``file = ...``) and a file with no gains are errors naming it. ``n``: the
+    machine's axes, which the gains' coordinates must match."""
     path = Path(path)
     chain = _LOADING.get()
     try:
@@ -238,9 +239,13 @@ def load_gains(path) -> Gains:
                          f"({' -> '.join(str(p) for p in chain + (here,))})")
     token = _LOADING.set(chain + (here,))
     try:
-        return _load_gains(path)
+        gains = _load_gains(path)
     finally:
         _LOADING.reset(token)
+    if n is not None and gains.n != n:
+        raise ValueError(f"{path}: the gains have n = {gains.n} coordinates but the machine has "
+                         f"n = {n} axes")
+    return gains
 
 
 def _load_gains(path: Path) -> Gains:
