@@ -178,7 +178,7 @@ def test_closed_loop_replay_with_the_machines_map(one):
     with pytest.raises(ValueError, match=r"function map is \(3, 3\) but the plant has n = 1"):
         identify(start, rec, ("mass",), mode="closed_loop", gains=fsmc.Gains.create(1),
                  controller=fsmc.Controller(), progress=False)
-    with pytest.raises(ValueError, match="q_ref1..q_ref1"):
+    with pytest.raises(ValueError, match=r"\(column q_ref1\)"):
         identify(start, {k: v for k, v in rec.items() if k != "q_ref"}, ("mass",),
                  mode="closed_loop", gains=fsmc.Gains.create(1), controller=ctrl, progress=False)
 

@@ -170,6 +170,12 @@ def _add_identify(subparsers) -> None:
                    help="the last fraction of the record kept for validation (default: %(default)s)")
     p.add_argument("--segment", type=positive_float, default=0.1, metavar="SECONDS",
                    help="length of the open-loop shooting segments (default: %(default)s)")
+    p.add_argument("--n-sub", type=positive_int, default=None, metavar="N",
+                   help="RK4 substeps per sample of the replay (default: the --start study's "
+                        "integration step, [scenario] dt / n_sub, else 1; a stiff transmission "
+                        "needs several)")
+    p.add_argument("--iterations", type=positive_int, default=30, metavar="N",
+                   help="Levenberg-Marquardt iterations at most (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_identify, parser=p)
 
@@ -181,21 +187,40 @@ def _run_identify(args) -> int:
     params = tuple(x.strip() for x in args.params.split(",") if x.strip())
     try:
         plant0 = names = None
+        sensor, step = "motor", None
         if args.start is not None:
+            import jax
+
             from fsmc.studies import study as fstudy
 
-            st = fstudy.load(args.start)
+            with jax.enable_x64(True):  # the start's fields as written (the fit runs in float64)
+                st = fstudy.load(args.start)
             plant0, names = st.plant(), st.machine().axis_names
+            sensor = st.controller().sensor_location  # where the study's axes are measured
+            sc = st.scenario()
+            step = float(sc.dt) / int(sc.n_sub)  # the study's integration step
         r = identify_job.run_identification(data, args.out, plant0=plant0, names=names,
                                             params=params, holdout=args.holdout,
-                                            segment=args.segment, progress=not args.no_progress)
+                                            segment=args.segment, progress=not args.no_progress,
+                                            sensor_location=sensor, n_sub=args.n_sub,
+                                            integration_step=step, iterations=args.iterations)
     except ValueError as err:
         args.parser.error(str(err))
     rms = ", ".join(f"{1e9 * v:.3g}" for v in r["validation_rms_m"] if v is not None)
     print(f"fitted {', '.join(r['params'])} to {data} in {r['wall_time_s']:.1f} s "
           f"(held-out residual RMS {rms or 'n/a'} nm per axis)")
     print(f"wrote {len(r['files'])} files to {args.out}")
-    return 0
+    trouble = []
+    if not r["converged"]:
+        trouble.append(f"the fit did not converge in {args.iterations} iterations (raise "
+                       "--iterations, or start closer with --start)")
+    if r["undetermined"]:
+        trouble.append(f"the record does not determine {', '.join(r['undetermined'])} (kept at "
+                       "the start, standard deviation inf): fit fewer --params or record motion "
+                       "that excites them")
+    for line in trouble:
+        print(f"fsmc identify: warning: {line}", file=sys.stderr)
+    return 1 if trouble else 0
 
 
 def _add_bench(subparsers) -> None:

@@ -18,6 +18,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 import time
 
 import jax
@@ -39,10 +40,18 @@ def default_start(n: int) -> Plant:
 
 
 def run_identification(data_path, out_dir, *, plant0=None, params=PARAMS, holdout: float = 0.25,
-                       segment: float = 0.1, progress: bool = True, names=None) -> dict:
+                       segment: float = 0.1, progress: bool = True, names=None,
+                       sensor_location: str = "motor", n_sub: int | None = None,
+                       integration_step: float | None = None, iterations: int = 30) -> dict:
     """Fit ``params`` of ``plant0`` (default `default_start` for the record's n axes) to the
     record at ``data_path`` (open-loop replay of its forces) and write the files of the module
-    docstring; ``names``: the n axis names in the figures (default ``axis 1 .. axis n``)."""
+    docstring; ``names``: the n axis names in the figures (default ``axis 1 .. axis n``);
+    ``sensor_location``: where the recorded positions were measured on a two-inertia axis
+    (``"motor"`` or ``"load"``); ``n_sub``: RK4 substeps per sample of the replay (a stiff
+    transmission needs several; default: enough for steps of at most ``integration_step``
+    seconds, e.g. a study's ``dt / n_sub``, else 1); ``iterations``: of Levenberg-Marquardt. The report's
+    ``converged`` and ``undetermined`` say whether to trust the plant: `identify` warns of
+    both, and ``fsmc identify`` exits 1 (its files written)."""
     record = read_record(data_path)
     n = int(record["axes"])
     if plant0 is not None and plant0.n != n:
@@ -51,15 +60,22 @@ def run_identification(data_path, out_dir, *, plant0=None, params=PARAMS, holdou
         from fsmc.viz.identify_plots import axis_names
 
         names = axis_names(n, names)  # checked before any work
-    from fsmc.identification.identify import check_settings
+    from fsmc.identification.identify import check_data, check_settings
 
-    check_settings(default_start(n) if plant0 is None else plant0, params, holdout)  # before the folder
+    start = default_start(n) if plant0 is None else plant0
+    if n_sub is None:
+        n_sub = 1 if integration_step is None else max(
+            1, math.ceil(record["dt"] / float(integration_step) * (1 - 1e-9)))
+    settings = dict(sensor_location=sensor_location, n_sub=n_sub, iterations=iterations,
+                    segment=segment)
+    check_settings(start, params, holdout, **settings)  # before the folder
+    check_data(start, record, holdout)
     with OutputDir(out_dir, FILES) as out:
         t0 = time.perf_counter()
         with jax.enable_x64(True):  # float64 throughout: the fit resolves nanometres
             plant0 = default_start(n) if plant0 is None else plant0.replace()
-            fit = identify(plant0, record, params, holdout=holdout, segment=segment,
-                           progress=progress)
+            fit = identify(plant0, record, params, holdout=holdout, progress=progress,
+                           **settings)
         wall = time.perf_counter() - t0
         report = dict(fit.report(), data=str(data_path), wall_time_s=wall)
         out.write_json("identify.json", report, allow_nan=False)

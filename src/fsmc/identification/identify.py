@@ -37,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import warnings
 from typing import Sequence
 
 import jax
@@ -104,6 +105,7 @@ class Identification:
     simulated: np.ndarray | None = None  # (N, n) m, the model's positions (per segment in open loop)
     covariance: np.ndarray | None = None  # (P*n, P*n) of the normalised parameters (`to_normalised`)
     plant0: Plant | None = None  # the start (it defines the normalisation)
+    undetermined: tuple = ()  # "field[axis]" (axis from 1) the record does not determine (std inf)
 
     @property
     def n(self) -> int:
@@ -116,21 +118,25 @@ class Identification:
         out = []
         for p in self.params:
             v, b = np.asarray(getattr(plant, p), float), np.asarray(getattr(self.plant0, p), float)
-            out.append((v - b) / np.maximum(np.abs(b), 1.0) if p in LINEAR else np.log(v / b))
+            out.append((v - b) / offset_scale(self.plant0, p) if p in LINEAR else np.log(v / b))
         return np.concatenate(out)
 
     def mahalanobis(self, plant: Plant) -> float:
         """Squared Mahalanobis distance of ``plant``'s fitted fields from the estimate: about
         chi-squared with P*n degrees of freedom if ``plant`` is the truth."""
         d = self.to_normalised(plant) - self.to_normalised(self.plant)
-        return float(d @ np.linalg.pinv(self.covariance) @ d)
+        ok = np.isfinite(np.diag(self.covariance))  # the fields the record determines
+        return float(d[ok] @ np.linalg.pinv(self.covariance[np.ix_(ok, ok)]) @ d[ok])
 
     def report(self) -> dict:
         """A JSON-ready report (``"format"`` versioned; `load_identification` reads it)."""
         return {"format": FORMAT, "mode": self.mode, "params": list(self.params), "axes": self.n,
                 "plant": {f: _encode_array(getattr(self.plant, f)) for f in _present(self.plant)},
                 "estimate": {p: np.asarray(getattr(self.plant, p)).tolist() for p in self.params},
-                "std": {p: np.asarray(v).tolist() for p, v in self.std.items()},
+                # null: a field the record does not determine (listed in "undetermined")
+                "std": {p: [x if math.isfinite(x) else None for x in np.asarray(v, float).tolist()]
+                        for p, v in self.std.items()},
+                "undetermined": list(self.undetermined),
                 "residual_rms_m": self.residual_rms.tolist(),
                 "validation_rms_m": [None if not math.isfinite(v) else v for v in self.validation_rms.tolist()],
                 "iterations": self.iterations, "converged": self.converged,
@@ -148,7 +154,10 @@ class Identification:
             val = repr(float(v)) if v.ndim == 0 else "[" + ", ".join(repr(float(x)) for x in v) + "]"
             note = ""
             if f in self.std:
-                note = "  # +- " + ", ".join(f"{x:.3g}" for x in np.asarray(self.std[f])) + f" {sp.unit}"
+                sd = np.asarray(self.std[f], float)
+                note = "  # +- " + ", ".join(f"{x:.3g}" for x in sd) + f" {sp.unit}"
+                if not np.all(np.isfinite(sd)):
+                    note += " (inf: not determined by the record, the start value kept)"
             lines.append(f"{f} = {val}{note}")
         return "\n".join(lines) + "\n"
 
@@ -177,7 +186,9 @@ def load_identification(path) -> Identification:
                 raise ValueError(f"std.{p} has shape {np.shape(v)}, the plant has n = {n} axes")
         return Identification(
             plant=plant, params=tuple(data["params"]),
-            std={p: np.asarray(v, float) for p, v in data["std"].items()},
+            std={p: np.array([np.inf if x is None else x for x in v], float)
+                 for p, v in data["std"].items()},
+            undetermined=tuple(data.get("undetermined", ())),
             residual_rms=np.asarray(data["residual_rms_m"], float),
             validation_rms=np.asarray([np.nan if v is None else v for v in data["validation_rms_m"]]),
             mode=data["mode"], iterations=int(data["iterations"]), converged=bool(data["converged"]),
@@ -197,10 +208,25 @@ def _present(plant: Plant) -> tuple[str, ...]:
     return tuple(Plant.specs()) + real
 
 
+GRAVITY = 9.81  # m/s^2: an offset parameter's scale is at least the weight of the axis's masses
+
+
+def offset_scale(plant0: Plant, p: str) -> np.ndarray:
+    """The scale [N] of an offset parameter ``p`` (of `LINEAR`: the gravity load) in the
+    normalised parameters: ``max(|start|, weight of the axis's masses, 1 N)`` per axis. The
+    trust region (`MAX_STEP`) moves it by at most half that per iteration, so a start of 0 N
+    reaches the weight of a heavy axis in a few iterations (with a scale of 1 N a 5 kg axis
+    hanging at 49 N took 30 iterations to reach 15 N)."""
+    moved = np.asarray(plant0.mass, float)
+    if plant0.dynamics is not None and plant0.dynamics.load_mass is not None:
+        moved = moved + np.asarray(plant0.dynamics.load_mass, float)
+    return np.maximum(np.maximum(np.abs(np.asarray(getattr(plant0, p), float)), GRAVITY * moved), 1.0)
+
+
 def _pack(plant0: Plant, params):
     """theta -> plant: normalised parameters (log ratio, or offset over a scale)."""
     base = {p: jnp.asarray(getattr(plant0, p)) for p in params}
-    scale = {p: jnp.maximum(jnp.abs(base[p]), 1.0) for p in params}
+    scale = {p: jnp.asarray(offset_scale(plant0, p)) for p in params if p in LINEAR}
 
     def to_plant(theta):  # theta (P, n)
         fields = {}
@@ -369,15 +395,22 @@ def _signal(data: dict, name: str, N: int, n: int, columns: str) -> np.ndarray:
     a = np.asarray(data[name], float)
     if a.shape != (N, n):
         raise ValueError(f"data[{name!r}] has shape {a.shape}, but a record of {N} samples of a "
-                         f"plant with n = {n} axes needs ({N}, {n}) (columns {columns})")
+                         f"plant with n = {n} axes needs ({N}, {n}) ({columns})")
+    bad = ~np.isfinite(a)
+    if bad.any():
+        i, j = (int(k) for k in np.argwhere(bad)[0])
+        raise ValueError(f"data[{name!r}][{i}, {j}] (sample {i}, axis {j + 1}) is {float(a[i, j])!r}: "
+                         "a record's signals must be finite")
     return a
 
 
 def check_settings(plant0: Plant, params, holdout, *, sensor_location: str = "motor",
-                   mode: str = MODES[0]) -> tuple:
+                   mode: str = MODES[0], n_sub: int = 1, iterations: int = 30,
+                   segment: float = 0.1) -> tuple:
     """The checks of `identify`'s settings (``params`` against the fields ``plant0`` can fit,
-    ``holdout``, ``sensor_location``, ``mode``), before any work: ``fsmc identify`` runs them
-    before it creates its output folder. Returns ``params`` as a tuple."""
+    ``holdout``, ``sensor_location``, ``mode``, ``n_sub``, ``iterations``, ``segment``), before
+    any work: ``fsmc identify`` runs them before it creates its output folder. Returns
+    ``params`` as a tuple."""
     check_plant(plant0)
     params = tuple(params)
     allowed = PARAMS + tuple(p for p in REAL_PARAMS if plant0.dynamics is not None
@@ -393,12 +426,59 @@ def check_settings(plant0: Plant, params, holdout, *, sensor_location: str = "mo
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if isinstance(holdout, bool) or not (isinstance(holdout, (int, float)) and 0.0 <= holdout < 0.9):
         raise ValueError(f"holdout must be in [0, 0.9), got {holdout!r}")
+    for name, v, lo in (("n_sub", n_sub, 1), ("iterations", iterations, 0)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= 100_000:
+            raise ValueError(f"{name} must be an integer in {lo}..100000, got {v!r}")
+    if (isinstance(segment, bool) or not isinstance(segment, (int, float, np.floating))
+            or not (math.isfinite(segment) and segment > 0)):
+        raise ValueError(f"segment must be a positive, finite length in seconds, got {segment!r}")
     for p in params:
         v = np.asarray(getattr(plant0, p))
         if p not in LINEAR and np.any(v <= 0):
             raise ValueError(f"plant0.{p} = {v.tolist()} must be positive to be fitted "
                              "(log parameterisation); start from a rough positive guess")
     return params
+
+
+def check_data(plant0: Plant, data, holdout, *, mode: str = MODES[0], gains=None,
+               controller=None) -> tuple:
+    """The checks of a record against ``plant0`` and the replay (`identify`'s ``data``), before
+    any work: ``fsmc identify`` runs them before it creates its output folder. Returns ``(dt,
+    q_meas, signals, N, N_fit)``."""
+    if not isinstance(data, dict) or "q_meas" not in data or "dt" not in data:
+        raise ValueError("data must be a record with dt and q_meas (fsmc.identification.records.read_record)")
+    n_axes = check_plant(plant0)
+    dt = data["dt"]
+    if (isinstance(dt, bool) or not isinstance(dt, (int, float, np.floating, np.integer))
+            or not (math.isfinite(dt) and dt > 0)):
+        raise ValueError(f"data['dt'] must be a positive, finite sample time in seconds, got {dt!r}")
+    dt = float(dt)
+    q_meas = np.asarray(data["q_meas"], float)
+    if q_meas.ndim != 2:
+        raise ValueError(f"data['q_meas'] must have shape (N, n), one column per axis, got {q_meas.shape}")
+    n = q_meas.shape[0]
+    q_meas = _signal(data, "q_meas", n, n_axes, _columns("q", n_axes))
+    n_fit = int(round(n * (1.0 - holdout)))
+    if n_fit < 10:
+        raise ValueError(f"the record has {n} samples; {n_fit} to fit is too few (at least 10, "
+                         f"holdout {holdout:g})")
+    sig = {}
+    for name, col in (("force", "F"), ("f_dis", "f_dis"), ("q_ref", "q_ref"), ("qd_ref", "qd_ref"),
+                      ("qdd_ref", "qdd_ref")):
+        if name in data:
+            sig[name] = _signal(data, name, n, n_axes, _columns(col, n_axes))
+    if mode == "open_loop" and "force" not in sig:
+        raise ValueError("open-loop replay needs the recorded axis forces "
+                         f"({_columns('F', n_axes)})")
+    if mode != "open_loop" and (gains is None or controller is None or "q_ref" not in sig):
+        raise ValueError(f"closed-loop replay needs the recorded references ({_columns('q_ref', n_axes)}), "
+                         "gains and controller")
+    return dt, q_meas, sig, n, n_fit
+
+
+def _columns(prefix: str, n: int) -> str:
+    """How the columns of a per-axis signal are named: ``F1`` or ``F1..F3``."""
+    return f"column {prefix}1" if n == 1 else f"columns {prefix}1..{prefix}{n}"
 
 
 def identify(plant0: Plant, data: dict, params: Sequence[str] = PARAMS, *,
@@ -423,34 +503,16 @@ def identify(plant0: Plant, data: dict, params: Sequence[str] = PARAMS, *,
     each open-loop segment's start state includes the load side and the lag's force. The
     record needs excitation around the resonance and the lag (a multisine or a chirp).
     """
-    params = check_settings(plant0, params, holdout, sensor_location=sensor_location, mode=mode)
-    if not isinstance(data, dict) or "q_meas" not in data or "dt" not in data:
-        raise ValueError("data must be a record with dt and q_meas (fsmc.identification.records.read_record)")
-    n_axes = check_plant(plant0)
-    dt = float(data["dt"])
-    q_meas = np.asarray(data["q_meas"], float)
-    if q_meas.ndim != 2:
-        raise ValueError(f"data['q_meas'] must have shape (N, n), one column per axis, got {q_meas.shape}")
-    n = q_meas.shape[0]
-    q_meas = _signal(data, "q_meas", n, n_axes, f"q1..q{n_axes}")
-    n_fit = int(round(n * (1.0 - holdout)))
-    if n_fit < 10:
-        raise ValueError(f"the record has {n} samples; {n_fit} to fit is too few")
-    sig = {}
-    for name, col in (("force", "F"), ("f_dis", "f_dis"), ("q_ref", "q_ref"), ("qd_ref", "qd_ref"),
-                      ("qdd_ref", "qdd_ref")):
-        if name in data:
-            sig[name] = _signal(data, name, n, n_axes, f"{col}1..{col}{n_axes}")
+    params = check_settings(plant0, params, holdout, sensor_location=sensor_location, mode=mode,
+                            n_sub=n_sub, iterations=iterations, segment=segment)
+    dt, q_meas, sig, n, n_fit = check_data(plant0, data, holdout, mode=mode, gains=gains,
+                                           controller=controller)
+    n_axes = q_meas.shape[1]
     theta0 = np.zeros((len(params), n_axes))
     if mode == "open_loop":
-        if "force" not in sig:
-            raise ValueError(f"open-loop replay needs the recorded axis forces (columns F1..F{n_axes})")
         run = _open_loop(plant0, params, dt, n_sub, sig, q_meas, n_fit, segment, theta0,
                          iterations, tol, progress, sensor_location)
     else:
-        if gains is None or controller is None or "q_ref" not in sig:
-            raise ValueError(f"closed-loop replay needs the recorded references (q_ref1..q_ref{n_axes}), "
-                             "gains and controller")
         run = _closed_loop(plant0, params, dt, n_sub, sig, q_meas, n_fit, gains, controller,
                            theta0, iterations, tol, progress, sensor_location)
     theta, hist, converged, J, r, r_val, simulated = run
@@ -465,17 +527,35 @@ def identify(plant0: Plant, data: dict, params: Sequence[str] = PARAMS, *,
     # sandwich (heteroscedasticity-robust) covariance: quantisation error is not uniform in
     # time (near velocity reversals an axis dwells on one quantum), so weight each sample by its
     # own squared residual instead of the mean variance
-    bread = np.linalg.pinv(J.T @ J)
+    k = P * n_axes
+    bread, free = _bread(J)
     meat = (J * (r * r)[:, None]).T @ J
     cov = bread @ meat @ bread * tau * m / max(m - n_par, 1)
-    k = P * n_axes
-    sd_theta = np.sqrt(np.maximum(np.diag(cov)[:k], 0.0)).reshape(P, n_axes)
-    cov_theta = cov[:k, :k]
+    # plant parameters the record does not determine: along a direction without information,
+    # or known to worse than a factor e^STD_MAX (log) or STD_MAX times their scale (offset)
+    free = free[:k] | (np.sqrt(np.maximum(np.diag(cov)[:k], 0.0)) > STD_MAX)
+    cov_theta = cov[:k, :k].copy()
+    cov_theta[free, :] = 0.0
+    cov_theta[:, free] = 0.0
+    cov_theta[free, free] = np.inf
+    sd_theta = np.sqrt(np.maximum(np.diag(cov_theta), 0.0)).reshape(P, n_axes)
+    undetermined = tuple(f"{p}[{j + 1}]" for i, p in enumerate(params) for j in range(n_axes)
+                         if free.reshape(P, n_axes)[i, j])
+    if undetermined:
+        warnings.warn(f"the record does not determine {', '.join(undetermined)} (axis numbers "
+                      "from 1): their columns of the Jacobian vanish or are combinations of "
+                      "others, so they keep values the data cannot check (standard deviation "
+                      "inf). Fit fewer fields (params) or record motion that excites them "
+                      "(both directions of travel for coulomb against gravity_load, "
+                      "accelerations for mass).", stacklevel=2)
+    if not converged:
+        warnings.warn(f"the fit did not converge in {iterations} iterations (residual RMS "
+                      f"{hist[-1]:.3g} m): raise iterations or start closer", stacklevel=2)
     std = {}
     for i, p in enumerate(params):
         v = np.asarray(getattr(plant, p))
         base = np.asarray(getattr(plant0, p))
-        std[p] = sd_theta[i] * (np.maximum(np.abs(base), 1.0) if p in LINEAR else v)
+        std[p] = sd_theta[i] * (offset_scale(plant0, p) if p in LINEAR else v)
     rr = r.reshape(-1, n_axes)
     res_rms = np.sqrt(np.mean(rr**2, axis=0))
     val_rms = (np.sqrt(np.mean(r_val.reshape(-1, n_axes) ** 2, axis=0))
@@ -484,7 +564,29 @@ def identify(plant0: Plant, data: dict, params: Sequence[str] = PARAMS, *,
                           validation_rms=val_rms, mode=mode, iterations=len(hist) - 1,
                           converged=converged, history=hist, samples=(n_fit, n - n_fit),
                           autocorrelation_time=tau, simulated=simulated, covariance=cov_theta,
-                          plant0=plant0)
+                          plant0=plant0, undetermined=undetermined)
+
+
+RANK_RTOL = 1e-8  # a singular value of the Jacobian below this fraction of the largest: no information
+STD_MAX = 10.0  # a normalised standard deviation above this (a factor e^10): not determined
+
+
+def _bread(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(J^T J)^-1`` on the directions the residuals determine, and the parameters that lie
+    along the others. ``J`` is in the normalised parameters (log ratios, offsets over their
+    scale, states in micrometres and 0.1 mm/s), so a direction whose singular value is below
+    `RANK_RTOL` of the largest moves the residuals a hundred million times less than the best
+    determined one: the record holds no information on it. Exactly proportional columns
+    (Coulomb friction and the gravity load of an axis that never reverses) give about 1e-16
+    there, a column of zeros (the mass of an axis that never accelerates) 0, where a plain
+    pseudo-inverse reports a variance of zero. Returns the bread and a mask of the parameters
+    with a component above 1e-3 along such a direction."""
+    _, sv, vt = np.linalg.svd(J, full_matrices=False)
+    keep = sv > RANK_RTOL * sv[0] if sv.size and sv[0] > 0 else np.zeros(sv.shape, bool)
+    v = vt[keep].T / sv[keep]
+    null = vt[~keep]
+    free = np.sum(null * null, axis=0) > 1e-6 if null.size else np.zeros(J.shape[1], bool)
+    return v @ v.T, free
 
 
 def _open_loop(plant0, params, dt, n_sub, data, q_meas, n_fit, segment, theta0, iterations,

@@ -50,17 +50,24 @@ SIGNALS = {  # name -> (numbered column prefix, unit)
 MAX_BYTES = 1 << 30
 
 
-def _columns_of_csv(path: Path, text: str) -> dict[str, np.ndarray]:
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
+def _columns_of_csv(path: Path, text: str) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The columns of a CSV record and, per sample, its line in the file (from 1, comment and
+    blank lines counted: the row an error names is the line a user opens)."""
+    kept = [(i, ln) for i, ln in enumerate(text.splitlines(), start=1)
+            if ln.strip() and not ln.lstrip().startswith("#")]
+    if not kept:
         raise ValueError(f"{path}: no header row")
-    rows = list(csv.reader(io.StringIO("\n".join(lines))))
+    lineno = np.array([i for i, _ in kept])
+    rows = list(csv.reader(io.StringIO("\n".join(ln for _, ln in kept))))
+    if len(rows) != len(kept):  # a quoted value across lines: number the rows as read
+        lineno = np.arange(1, len(rows) + 1)
     header = [h.strip() for h in rows[0]]
     if len(set(header)) != len(header):
         dup = sorted({h for h in header if header.count(h) > 1})
         raise ValueError(f"{path}: column {dup[0]!r} appears twice in the header")
     cols = {h: np.empty(len(rows) - 1) for h in header}
-    for r, row in enumerate(rows[1:], start=2):
+    for k, row in enumerate(rows[1:]):
+        r = int(lineno[k + 1])
         if len(row) != len(header):
             raise ValueError(f"{path}: row {r} has {len(row)} values, the header {len(header)}")
         for h, v in zip(header, row):
@@ -68,8 +75,8 @@ def _columns_of_csv(path: Path, text: str) -> dict[str, np.ndarray]:
                 x = float(v)
             except ValueError:
                 raise ValueError(f"{path}: column {h!r}, row {r}: {v.strip()!r} is not a number") from None
-            cols[h][r - 2] = x
-    return cols
+            cols[h][k] = x
+    return cols, lineno[1:]
 
 
 def _columns_of_npz(path: Path) -> dict[str, np.ndarray]:
@@ -80,14 +87,20 @@ def _columns_of_npz(path: Path) -> dict[str, np.ndarray]:
         raise ValueError(f"{path}: not a readable NPZ file ({err})") from None
 
 
-def _finite(path, name, x, col=None) -> np.ndarray:
+def _where(rows, i: int) -> str:
+    """Sample ``i`` as an error names it: the CSV file's row (its line), or the NPZ array's
+    index."""
+    return f"row {int(rows[i])}" if rows is not None else f"sample {i} (from 0)"
+
+
+def _finite(path, name, x, rows=None) -> np.ndarray:
     if x.dtype.kind not in "fiu":
         raise ValueError(f"{path}: column {name!r} holds {x.dtype} values, not numbers")
     x = x.astype(float)
     bad = ~np.isfinite(x)
     if bad.any():
         r = int(np.argwhere(bad)[0][0])
-        raise ValueError(f"{path}: column {col or name!r}, row {r + 2 if col is None else r + 2}: "
+        raise ValueError(f"{path}: column {name!r}, {_where(rows, r)}: "
                          f"{x.reshape(len(x), -1)[r].tolist()} is not finite")
     return x
 
@@ -114,14 +127,18 @@ def read_record(path, *, dt: float | None = None) -> dict:
         raise ValueError(f"record {str(path)!r} does not exist or is not a file")
     if path.stat().st_size > MAX_BYTES:
         raise ValueError(f"record {path}: larger than {MAX_BYTES} bytes")
+    if dt is not None and (isinstance(dt, bool) or not isinstance(dt, (int, float, np.floating))
+                           or not (math.isfinite(dt) and dt > 0)):
+        raise ValueError(f"record {path}: dt must be a positive, finite number of seconds, got {dt!r}")
+    rows = None
     if path.suffix.lower() == ".npz":
         cols = _columns_of_npz(path)
     elif path.suffix.lower() in (".csv", ".txt"):
-        try:
-            text = path.read_text(encoding="utf-8")
+        try:  # utf-8-sig: a byte-order mark (spreadsheets' "CSV UTF-8") is not part of the header
+            text = path.read_text(encoding="utf-8-sig")
         except UnicodeDecodeError as err:
             raise ValueError(f"record {path}: not UTF-8 text (offset {err.start})") from None
-        cols = _columns_of_csv(path, text)
+        cols, rows = _columns_of_csv(path, text)
     else:
         raise ValueError(f"record {path}: unknown format {path.suffix!r}; use .csv or .npz")
     out: dict = {}
@@ -130,7 +147,7 @@ def read_record(path, *, dt: float | None = None) -> dict:
     for name, (prefix, _unit) in SIGNALS.items():
         have = _numbered(cols, prefix)
         if name in cols:
-            a = _finite(path, name, np.asarray(cols[name]))
+            a = _finite(path, name, np.asarray(cols[name]), rows)
             if a.ndim != 2 or a.shape[1] < 1:
                 raise ValueError(f"{path}: array {name!r} must have shape (N, n), one column per "
                                  f"axis, got {a.shape}")
@@ -144,7 +161,7 @@ def read_record(path, *, dt: float | None = None) -> dict:
                 raise ValueError(f"{path}: column {prefix + str(gap)!r} is missing "
                                  f"({prefix}1..{prefix}{k} go together)")
             numbered = [have[i] for i in range(1, k + 1)]
-            out[name] = np.stack([_finite(path, c, np.asarray(cols[c]).reshape(-1)) for c in numbered], 1)
+            out[name] = np.stack([_finite(path, c, np.asarray(cols[c]).reshape(-1), rows) for c in numbered], 1)
             used.update(numbered)
             groups[f"{prefix}1..{prefix}{k}" if k > 1 else f"{prefix}1"] = k
     if len(set(groups.values())) > 1:
@@ -153,7 +170,7 @@ def read_record(path, *, dt: float | None = None) -> dict:
                          "signal needs one column per axis")
     n = {name: a.shape[0] for name, a in out.items()}
     if "t" in cols:
-        t = _finite(path, "t", np.asarray(cols["t"]).reshape(-1))
+        t = _finite(path, "t", np.asarray(cols["t"]).reshape(-1), rows)
         n["t"] = t.shape[0]
         used.add("t")
     if not out:
@@ -176,7 +193,7 @@ def read_record(path, *, dt: float | None = None) -> dict:
         off = np.abs(steps - step) > 1e-6 * step
         if off.any():
             r = int(np.argmax(off))
-            raise ValueError(f"{path}: column 't', row {r + 3}: sample times must be equally "
+            raise ValueError(f"{path}: column 't', {_where(rows, r + 1)}: sample times must be equally "
                              f"spaced ({steps[r]!r} s against {step!r} s)")
         if dt is not None and not math.isclose(dt, step, rel_tol=1e-6):
             raise ValueError(f"{path}: column 't' gives dt = {step!r} s, but dt = {dt!r} was asked")
