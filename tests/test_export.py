@@ -426,3 +426,63 @@ def test_a_bilateral_pair_exports_its_force_role(tmp_path, force_sensor, estimat
             ex32 = export.c_controller(m, m.gains, ctrl, 1e-4, tmp_path / "f", float32=True)
             r32 = export.verify(ex32, sc, environment=env, key=jax.random.key(3), timing=False)
         assert r32.ok and r32.max_rel_error <= 1e-5, str(r32)
+
+
+def test_values_out_of_floats_range_are_named_before_anything_is_written(tmp_path):
+    m = fsmc.machines.get("paper")
+    bad = [
+        (m.plant, m.gains.replace(D=np.full(3, 1e39)), 1e-4, r"gains.D = \[1e\+39.*out of float's range"),
+        (m.plant.replace(mass_nominal=np.full(3, 1e-50)), m.gains, 1e-4,
+         r"plant.mass_nominal = \[1e-50.*rounded to float32 it is \[0.0"),
+        (m.plant, m.gains, 1e-46, r"dt = 1e-46 s is out of float's range"),
+    ]
+    with jax.enable_x64(True):
+        for plant, gains, dt, msg in bad:
+            plant = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), plant)
+            gains = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), gains)
+            with pytest.raises(ValueError, match=msg):
+                export.c_controller(plant, gains, m.controller(), dt, tmp_path / "never",
+                                    float32=True)
+            export.c_controller(plant, gains, m.controller(), dt, tmp_path / "double")  # fits double
+    for out in ("", "  ", None, 3):
+        with pytest.raises(ValueError, match="out_dir must be a folder path"):
+            export.c_controller(m, out_dir=out)
+    assert not (tmp_path / "never").exists()
+
+
+def test_an_empty_gains_path_is_refused_not_read_as_none(tmp_path, capsys):
+    for cmd in ("export", "analyze"):
+        with pytest.raises(SystemExit) as err:
+            cli.main([cmd, "--gains", "", "--out", str(tmp_path / cmd)])
+        assert err.value.code == 2 and "must be a file path, got ''" in capsys.readouterr().err
+        assert not (tmp_path / cmd).exists()
+
+
+@needs_cc
+@pytest.mark.skipif(shutil.which("g++") is None and shutil.which("c++") is None,
+                    reason="no C++ compiler on this machine")
+def test_the_header_links_from_cpp_and_replay_reads_a_quoted_header(tmp_path):
+    import subprocess
+
+    m = fsmc.machines.get("single_axis")
+    ex = export.c_controller(m, out_dir=tmp_path / "c")
+    cxx = shutil.which("g++") or shutil.which("c++")
+    cc = export.verification.find_compiler()
+    (tmp_path / "c" / "main.cpp").write_text(
+        '#include "fsmc_controller.h"\n#include <cstdio>\nint main() {\n'
+        '  fsmc_state s; double q[FSMC_N] = {0}, z[FSMC_N] = {0}, f[FSMC_N];\n'
+        '  fsmc_init(&s, q, z); fsmc_step(&s, q, q, z, z, z, f);\n'
+        '  std::printf("%g\\n", f[0]); return 0; }\n')
+    subprocess.run([*cc, "-c", "fsmc_controller.c", "-o", "c.o"], cwd=ex.out_dir, check=True)
+    subprocess.run([cxx, "main.cpp", "c.o", "-o", "main", "-lm"], cwd=ex.out_dir, check=True)
+    assert subprocess.run(["./main"], cwd=ex.out_dir, capture_output=True, text=True,
+                          check=True).stdout.strip() == "0"
+    # a spreadsheet quotes the header's names: replay reads them as fsmc.data does
+    rep = export.verify(ex, first(m.scenario, 200), timing=False)
+    assert rep.ok
+    text = (ex.out_dir / "trajectory.csv").read_text().splitlines()
+    text[0] = ",".join(f'"{c}"' for c in text[0].split(","))
+    (ex.out_dir / "quoted.csv").write_text("\n".join(text) + "\n")
+    subprocess.run(["./replay", "quoted.csv", "quoted_forces.csv", "--no-timing"], cwd=ex.out_dir,
+                   check=True)
+    assert (ex.out_dir / "quoted_forces.csv").read_text() == (ex.out_dir / "forces.csv").read_text()

@@ -23,7 +23,7 @@ Example:
 
 from __future__ import annotations
 
-from fsmc.app.args import out_dir
+from fsmc.app.args import file_path, out_dir
 
 import json
 import math
@@ -294,7 +294,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("study", nargs="?", default=None, metavar="STUDY",
                    help="a study (TOML) whose plant and start gains to analyse (with --plant "
                    "study, the default when a study is given)")
-    p.add_argument("--gains", default=None, metavar="FILE",
+    p.add_argument("--gains", type=file_path, default=None, metavar="FILE",
                    help="gains file: a study or gains TOML, a saved result or gains JSON, a "
                    "JSON file with a 'gains' mapping {field: [n values]}, or a tune job's "
                    "result.json (its paper, random_search and tuned sets); default: the paper "

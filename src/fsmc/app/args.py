@@ -54,3 +54,11 @@ def out_dir(text: str) -> str:
         raise argparse.ArgumentTypeError(f"must be a folder path, got {text!r} (an empty path "
                                          "would write into the current folder)")
     return text
+
+
+def file_path(text: str) -> str:
+    """A file argument: a non-empty path (an empty one, as an unset shell variable gives,
+    would silently fall back to the default)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"must be a file path, got {text!r}")
+    return text

@@ -8,7 +8,7 @@ through it (`fsmc.export.verify`), printing the force error, the code size and t
 
 from __future__ import annotations
 
-from fsmc.app.args import out_dir
+from fsmc.app.args import file_path, out_dir
 
 import json
 import sys
@@ -27,7 +27,7 @@ def add_parser(subparsers) -> None:
         "gains are exported unless --gains is given.")
     p.add_argument("source", nargs="?", default=None, metavar="STUDY | RESULT",
                    help="a study TOML or a tune job's result.json or folder (default: the paper study)")
-    p.add_argument("--gains", default=None, metavar="FILE",
+    p.add_argument("--gains", type=file_path, default=None, metavar="FILE",
                    help="gains to export (a gains JSON or TOML, a saved result, a result.json); "
                    "default: a result's tuned gains, a study's start gains")
     p.add_argument("--out", type=out_dir, default=None, metavar="DIR",

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -69,8 +70,9 @@ class Export:
         return {f: (self.out_dir / f).stat().st_size for f in (c_code.HEADER, c_code.SOURCE)}
 
 
-def _unbatched(record, what: str, n: int) -> None:
-    """One record of n axes whose every value keeps its rule (`fsmc._pytree.RULES`)."""
+def _unbatched(record, what: str, n: int, float32: bool = False) -> None:
+    """One record of n axes whose every value keeps its rule (`fsmc._pytree.RULES`), also
+    once rounded to float32 for a ``float`` export (1e39 is inf there, 1e-50 is 0)."""
     from fsmc._pytree import RULES
 
     for name, sp in type(record).specs().items():
@@ -83,6 +85,14 @@ def _unbatched(record, what: str, n: int) -> None:
         if not np.all(np.isfinite(v)) or not np.all(np.asarray(rule(v))):
             raise ValueError(f"fsmc.export: {what}.{name} must be finite and {says}, got "
                              f"{v.tolist()}")
+        if float32:
+            with np.errstate(over="ignore", under="ignore"):
+                r = np.asarray(v, np.float64).astype(np.float32)
+            if not np.all(np.isfinite(r)) or not np.all(np.asarray(rule(r))):
+                raise ValueError(
+                    f"fsmc.export: {what}.{name} = {v.tolist()} is out of float's range: "
+                    f"rounded to float32 it is {r.tolist()}, which must be finite and {says} "
+                    "(export in double, or rescale)")
 
 
 def _is_float32(record) -> bool:
@@ -107,6 +117,12 @@ def _seconds(dt, float32: bool) -> float:
         value = float(a)
     if not (math.isfinite(value) and value > 0):
         raise ValueError(f"fsmc.export: dt must be a positive number of seconds, got {dt!r}")
+    if float32:
+        with np.errstate(over="ignore", under="ignore"):
+            r = float(np.float32(value))
+        if not (math.isfinite(r) and r > 0):
+            raise ValueError(f"fsmc.export: dt = {value!r} s is out of float's range (float32 "
+                             f"rounds it to {r!r}); export in double")
     return value
 
 
@@ -151,8 +167,8 @@ def check_exportable(plant: Plant, gains: Gains, controller: Controller, dt,
         raise ValueError(f"fsmc.export: gains must be a fsmc.Gains, got {type(gains).__name__}")
     n = plant.n
     fm.check_size(n, "the plant")
-    _unbatched(plant, "plant", n)
-    _unbatched(gains, "gains", n)
+    _unbatched(plant, "plant", n, float32)
+    _unbatched(gains, "gains", n, float32)
     from fsmc.rollout.validate import check_roles
 
     check_roles(controller, gains, n)  # a force coordinate needs a force loop, named
@@ -181,6 +197,9 @@ def c_controller(machine_or_plant, gains: Gains | None = None, controller: Contr
     from fsmc._files import OutputDir
     from fsmc.machines.machine import Machine
 
+    if not isinstance(out_dir, (str, os.PathLike)) or not str(out_dir).strip():
+        raise ValueError(f"fsmc.export: out_dir must be a folder path, got {out_dir!r} (an empty "
+                         "path would write into the current folder)")
     if isinstance(machine_or_plant, Machine):
         m = machine_or_plant
         plant = m.plant

@@ -222,6 +222,13 @@ def constants(plant: Plant, gains: Gains, controller: Controller, dt: float, *,
             values["COULOMB"] = (per_axis("coulomb"), "N", "modelled Coulomb friction")
             values["V_S"] = (float(np.asarray(arr(plant.v_s))), "m/s", "Coulomb tanh smoothing")
         dt_value = float(np.asarray(dt_a))
+    for name, (value, unit, what) in values.items():  # a derived constant out of range, named
+        vals = value if isinstance(value, tuple) else (value,)
+        if not all(math.isfinite(v) for v in vals):
+            raise ValueError(
+                f"fsmc.export: the constant {name} ({what}) is {list(vals)} [{unit}] in "
+                f"{'float' if float32 else 'double'}: a gain or plant value it is computed "
+                "from is out of range" + ("; export in double" if float32 else ""))
     return Constants(n, dt_value, controller, force_loop, float32,
                      values)
 
@@ -323,8 +330,14 @@ typedef struct {{
     int started; /* 0 until the first fsmc_step after fsmc_init */
 }} fsmc_state;
 
+#ifdef __cplusplus
+extern "C" {{            /* callable from C++ (an EtherCAT master, a ROS node) */
+#endif
 {init};
 {step};
+#ifdef __cplusplus
+}}
+#endif
 
 #endif /* FSMC_CONTROLLER_H */
 """

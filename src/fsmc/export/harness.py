@@ -5,7 +5,8 @@
 forces ``t, F1 .. Fn`` [N] with every digit needed to read them back exactly. It then times
 `fsmc_step` over the same rows and prints the nanoseconds per call on stderr (``--no-timing``
 skips that). A user runs it on the target against fsmc's own trajectory: the forces it
-writes must equal the record's.
+writes must equal the record's (with a computation delay of d samples, its row k equals the
+record's row k + d: the record holds the force in force, the code the command just computed).
 """
 
 from __future__ import annotations
@@ -127,6 +128,7 @@ static int split(char *text, char **out)
         char *stop = end != NULL ? end : p + strlen(p);
         while (*p == ' ' || *p == '\\t') ++p;
         while (stop > p && (stop[-1] == ' ' || stop[-1] == '\\t' || stop[-1] == '\\n' || stop[-1] == '\\r')) --stop;
+        if (stop - p >= 2 && *p == '"' && stop[-1] == '"') {{ ++p; --stop; }}  /* "q1" as a spreadsheet quotes it */
         if (count == MAX_COLUMNS) {{
             fprintf(stderr, "replay: more than %d columns\\n", MAX_COLUMNS);
             exit(2);
