@@ -180,3 +180,27 @@ def test_an_empty_output_folder_is_refused(command, tmp_path, capsys, monkeypatc
     assert e.value.code == 2
     assert "--out: must be a folder path, got ''" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_folder_holding_a_run_of_another_system_is_refused_naming_the_change(tmp_path):
+    """The run's identity covers the system tables and the numbers they build (files read
+    included), not only [tune]: a rerun with another plant, horizon or plant file is refused."""
+    from fsmc._files import OutputDir
+
+    (tmp_path / "plant.toml").write_text("[plant]\nquantum = 1e-8\n")
+    base = "[tune]\nsimulations = 200\n[scenario]\nhorizon = 0.02\n"
+    (tmp_path / "a.toml").write_text(base)
+    (tmp_path / "q.toml").write_text(base + "[plant]\nquantum = 0.0\n")
+    (tmp_path / "f.toml").write_text(base + "[plant]\nfile = 'plant.toml'\n")
+    with OutputDir(tmp_path / "out", ()) as out:
+        jobs._claim(out, jobs.run_identity(study.load(tmp_path / "a.toml")))
+        jobs._claim(out, jobs.run_identity(study.load(tmp_path / "a.toml")))  # the same: resumes
+        with pytest.raises(ValueError, match=r"other settings \(system.plant only in this run"):
+            jobs._claim(out, jobs.run_identity(study.load(tmp_path / "q.toml")))
+        with pytest.raises(ValueError, match=r"system.scenario.horizon: 0.02 saved, 0.05 now"):
+            jobs._claim(out, jobs.run_identity(study.load(tmp_path / "a.toml", horizon=0.05)))
+    with OutputDir(tmp_path / "out_f", ()) as out:
+        jobs._claim(out, jobs.run_identity(study.load(tmp_path / "f.toml")))
+        (tmp_path / "plant.toml").write_text("[plant]\nquantum = 2e-8\n")  # the file changed
+        with pytest.raises(ValueError, match=r"system_numbers \(plant, controller"):
+            jobs._claim(out, jobs.run_identity(study.load(tmp_path / "f.toml")))

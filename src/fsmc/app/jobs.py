@@ -88,8 +88,29 @@ def run_identity(study: Study) -> dict:
     settings = {t: {k: v for k, v in keys.items() if (t, k) != ("tune", "checkpoint_every")}
                 for t, keys in study.values.items()}
     return {"format": STAGE_FORMAT, "settings": settings,
+            # the system as written (a change is named by its key) and as built (the numbers
+            # of the plant, controller, scenario, environment and start gains, which also
+            # cover the files the tables read)
+            "system": json.loads(json.dumps(study.tables, default=str, allow_nan=True)),
+            "system_numbers (plant, controller, scenario, environment, gains, files read)":
+                system_digest(study),
             "x64": bool(jax.config.jax_enable_x64), "backend": jax.default_backend(),
             "devices": jax.device_count(), "jax": jax.__version__, "fsmc": fsmc.__version__}
+
+
+def system_digest(study: Study) -> str:
+    """A digest of the numbers a study's system is built from: every array of its plant,
+    scenario, environment and start gains (values, dtype, shape), its controller and machine."""
+    plant, spread, controller, scenario, environment, gains, machine = study.built
+    h = hashlib.sha256()
+    leaves, tree = jax.tree_util.tree_flatten((plant, scenario, environment, gains))
+    h.update(str(tree).encode())
+    for leaf in leaves:
+        a = np.asarray(leaf)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(repr((spread, controller, machine.name)).encode())
+    return h.hexdigest()
 
 
 def _differences(old, new, where="") -> list[str]:
