@@ -204,3 +204,34 @@ def test_a_folder_holding_a_run_of_another_system_is_refused_naming_the_change(t
         (tmp_path / "plant.toml").write_text("[plant]\nquantum = 2e-8\n")  # the file changed
         with pytest.raises(ValueError, match=r"system_numbers \(plant, controller"):
             jobs._claim(out, jobs.run_identity(study.load(tmp_path / "f.toml")))
+
+
+@pytest.mark.parametrize("name", ["single_axis", "gantry", "stewart", "bilateral"])
+def test_a_catalogue_machine_keeps_its_scenario_at_another_horizon(tmp_path, name):
+    """[scenario] horizon / dt / n_sub (and --horizon) change the machine's own scenario; they
+    used to replace it by the table's defaults (the paper's 2 um sine and 2 N noise)."""
+    m = fsmc.machines.get(name)
+    own = m.scenario
+    leaves = lambda sc: [np.asarray(a) for a in jax.tree_util.tree_leaves(sc)]
+    (tmp_path / "s.toml").write_text(f"[machine]\nname = '{name}'\n[scenario]\n"
+                                     f"horizon = {own.n_steps * 1e-4!r}\n")
+    same = study.load(tmp_path / "s.toml").scenario()
+    assert all(np.array_equal(a, b) for a, b in zip(leaves(same), leaves(own)))
+    short = study.load(tmp_path / "s.toml", horizon=0.05).scenario()
+    assert short.n_steps == 500
+    np.testing.assert_array_equal(np.asarray(short.q_ref), np.asarray(own.q_ref)[:500])
+    assert float(short.dis_std) == float(own.dis_std)
+    (tmp_path / "d.toml").write_text(f"[machine]\nname = '{name}'\n[scenario]\nhorizon = 0.05\n"
+                                     "dt = 2e-4\nn_sub = 2\n")
+    coarse = study.load(tmp_path / "d.toml").scenario()
+    assert (coarse.n_steps, coarse.n_sub) == (250, 2)
+    np.testing.assert_allclose(np.asarray(coarse.q_ref), np.asarray(own.q_ref)[:500:2],
+                               rtol=1e-6, atol=1e-12)
+    # any other key: the table describes the whole scenario, as before
+    (tmp_path / "r.toml").write_text(f"[machine]\nname = '{name}'\n[scenario]\nhorizon = 0.05\n"
+                                     "[scenario.reference]\nkind = 'step'\namplitude = 1e-6\n")
+    step = study.load(tmp_path / "r.toml").scenario()
+    assert float(np.max(np.abs(np.asarray(step.q_ref)))) == pytest.approx(1e-6)
+    with pytest.raises(ValueError, match=r"scenario.n_sub must be an integer"):
+        (tmp_path / "b.toml").write_text(f"[machine]\nname = '{name}'\n[scenario]\nn_sub = 0\n")
+        study.load(tmp_path / "b.toml")

@@ -155,6 +155,7 @@ def machine() -> Machine:
     fm = FunctionMap.linear(MAP)
     return Machine(
         name="bilateral", plant=plant(), function_map=fm, gains=gains(), scenario=push(),
+        scenario_of=push,
         axes=(Name("master", "m"), Name("slave", "m")),
         coordinates=(Name("difference", "m"), Name("sum", "m")), source=SOURCE,
         roles=ROLES, operator=operator(), environment=wall())

@@ -11,6 +11,8 @@ the two drives is not modelled.
 
 from __future__ import annotations
 
+import functools
+
 from fsmc.machines.machine import Machine, Name, function_sine
 from fsmc.model.function_map import FunctionMap
 from fsmc.model.gains import Gains
@@ -30,5 +32,6 @@ def machine() -> Machine:
     return Machine(
         name="gantry", plant=plant, function_map=fm, gains=Gains.create(2),
         scenario=function_sine(fm, [5e-3, 0.0], horizon=2.0, dis_std=5.0),
+        scenario_of=functools.partial(function_sine, fm, [5e-3, 0.0], dis_std=5.0),
         axes=(Name("x1", "m"), Name("x2", "m")),
         coordinates=(Name("position", "m"), Name("skew", "m")), source=SOURCE)

@@ -50,7 +50,10 @@ class Machine:
     `fsmc.Scenario`); ``axes`` and ``coordinates`` (n `Name`s each, with units); ``source``
     (where the numbers come from); ``roles``, ``operator``, ``environment``: the roles of the
     coordinates (`fsmc.Controller.roles`) and the default operator and environment of a machine
-    that interacts (the bilateral pair), else None.
+    that interacts (the bilateral pair), else None; ``scenario_of``: a function
+    ``(horizon=, dt=, n_sub=) -> Scenario`` that builds the default scenario at another horizon
+    and sample time (what a study's ``[scenario] horizon`` or ``fsmc tune --horizon`` changes),
+    or None.
 
     Example:
         >>> m = fsmc.machines.get("single_axis")
@@ -69,6 +72,9 @@ class Machine:
     roles: tuple[str, ...] | None = None  # the coordinates' roles (None: all "motion")
     operator: object = None  # a default `fsmc.Operator` (the hand on the master), or None
     environment: object = None  # a default `fsmc.Environment`, or None
+    # builds `scenario` at another horizon, dt and n_sub: ``scenario_of(horizon=, dt=, n_sub=)``
+    # (a study that changes only those keeps the machine's scenario); None: not offered
+    scenario_of: object = None
 
     def __post_init__(self):
         n = self.plant.n

@@ -8,6 +8,8 @@ a 1 nm optical linear encoder; horizontal, so no gravity load. The role map is t
 
 from __future__ import annotations
 
+import functools
+
 from fsmc.machines.machine import Machine, Name, function_sine
 from fsmc.model.function_map import FunctionMap
 from fsmc.model.gains import Gains
@@ -26,4 +28,5 @@ def machine() -> Machine:
     return Machine(
         name="single_axis", plant=plant, function_map=fm, gains=Gains.create(1),
         scenario=function_sine(fm, [1e-3], horizon=2.0, dis_std=0.5),
+        scenario_of=functools.partial(function_sine, fm, [1e-3], dis_std=0.5),
         axes=(Name("x", "m"),), coordinates=(Name("x", "m"),), source=SOURCE)

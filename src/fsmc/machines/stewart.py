@@ -15,6 +15,8 @@ is neglected in that share).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from fsmc.machines.machine import Machine, Name, function_sine
@@ -79,5 +81,7 @@ def machine() -> Machine:
         name="stewart", plant=plant, function_map=fm, gains=Gains.create(6),
         # heave 2 mm and a 5 mrad roll, in phase
         scenario=function_sine(fm, [0.0, 0.0, 2e-3, 5e-3, 0.0, 0.0], horizon=2.0, dis_std=2.0),
+        scenario_of=functools.partial(function_sine, fm, [0.0, 0.0, 2e-3, 5e-3, 0.0, 0.0],
+                                      dis_std=2.0),
         axes=tuple(Name(f"leg {i + 1}", "m") for i in range(6)),
         coordinates=tuple(Name(a, u) for a, u in names), source=SOURCE)

@@ -559,6 +559,35 @@ def gains_table(name: str, data: dict, base: Path, gains: Gains) -> Gains:
     return gains.replace(**fields)
 
 
+MACHINE_SCENARIO_KEYS = ("horizon", "dt", "n_sub")  # what keeps a catalogue machine's scenario
+
+
+def machine_scenario(name: str, data: dict, machine) -> Scenario:
+    """A catalogue machine's default scenario (`fsmc.Machine.scenario_of`) at the ``horizon``,
+    ``dt`` and ``n_sub`` of ``data`` (each defaulting to the machine's own)."""
+    w = lambda k: _where(name, "scenario", k)
+    sc = machine.scenario
+    # the machine's dt as its decimal (a scenario built at JAX's default precision holds
+    # 1e-4 s as 9.9999997e-05)
+    own_dt = float(np.format_float_positional(np.asarray(sc.dt).item(), unique=True, trim="-")
+                   if np.asarray(sc.dt).dtype != np.float32 else
+                   np.format_float_positional(np.float32(sc.dt), unique=True, trim="-"))
+    dt = number(w("dt"), data.get("dt", own_dt), lo=0.0, lo_open=True)
+    horizon = number(w("horizon"), data.get("horizon", round(sc.n_steps * own_dt, 12)),
+                     lo=0.0, lo_open=True)
+    try:
+        whole_samples(f"{w('horizon')}", horizon, dt, minimum=3)
+    except ValueError as err:
+        raise ValueError(f"{err} (scenario.dt)") from None
+    n_sub = data.get("n_sub", int(sc.n_sub))
+    if isinstance(n_sub, bool) or not isinstance(n_sub, int) or not 1 <= n_sub <= 1000:
+        raise ValueError(f"{w('n_sub')} must be an integer in 1..1000, got {n_sub!r}")
+    try:
+        return machine.scenario_of(horizon=horizon, dt=dt, n_sub=n_sub)
+    except ValueError as err:
+        raise ValueError(f"{name}: scenario of machine {machine.name!r}: {err}") from None
+
+
 def system(name: str, data: dict, base: Path):
     """``(plant, spread, controller, scenario, environment, gains, machine)`` of a study's
     tables; ``machine`` is the `fsmc.Machine` they describe (names, units, defaults)."""
@@ -575,9 +604,14 @@ def system(name: str, data: dict, base: Path):
         fm = machine.function_map if not own else catalogue.get("paper").function_map
     controller = controller_table(name, data.get("controller", {}), fm, n,
                                   None if own else machine.roles)
-    if "scenario" in data or own or machine.name == "paper":
+    st = data.get("scenario", {})
+    if (not own and machine.name != "paper" and machine.scenario_of is not None
+            and isinstance(st, dict) and set(st) <= set(MACHINE_SCENARIO_KEYS)):
+        # a catalogue machine's own scenario, at the horizon, dt and n_sub the table changes
+        scenario = machine_scenario(name, st, machine)
+    elif "scenario" in data or own or machine.name == "paper":
         # the paper's study scenario is the [scenario] table's defaults (1 s of eq. 26's sine)
-        scenario = scenario_table(name, data.get("scenario", {}), plant, controller, base)
+        scenario = scenario_table(name, st, plant, controller, base)
     else:
         scenario = machine.scenario
     environment = environment_table(name, data.get("environment"), n)
