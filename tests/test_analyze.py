@@ -85,3 +85,41 @@ def test_a_bad_gain_value_is_refused_before_the_output_folder(tmp_path, capsys):
     assert e.value.code == 2
     assert "Gains.C must be positive" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_studys_delay_sample_time_and_controller_are_analysed(tmp_path, monkeypatch, capsys):
+    """fsmc analyze STUDY linearises the study's loop: its computation delay, its sample time
+    and its controller's options (it used to analyse every study at 1e-4 s without delay).
+    Reference: eq. 7's loop without estimator on the exact model, each coordinate a double
+    integrator under zero-order hold whose control acts d samples late, in NumPy."""
+    real = an.compare.configurations
+    monkeypatch.setattr(analyze.compare, "configurations",  # one estimator keeps it short
+                        lambda **kw: real(estimators=("none",), **kw))
+    dt, d = 4e-4, 2
+    (tmp_path / "s.toml").write_text(
+        f"[scenario]\nhorizon = 0.2\ndt = {dt}\n[[scenario.disturbance]]\nkind = 'white'\n"
+        f"hold_time = {dt}\n[controller]\ndelay = {d}\nsaturation = 'hard'\n")
+    assert cli.main(["analyze", str(tmp_path / "s.toml"), "--plant", "exact", "--out",
+                     str(tmp_path / "a"), "--no-progress"]) == 0
+    res = json.loads((tmp_path / "a" / "analysis.json").read_text())
+    c = res["settings"]["controllers"]["none"]
+    assert (c["delay"], c["saturation"]) == (d, "hard") and res["settings"]["dt"] == dt
+    got = np.array([complex(*p) for p in next(iter(res["results"].values()))["none"]["poles"]])
+    g = fsmc.paper_gains()
+    want = []
+    for C, Q, D in zip(*(np.asarray(getattr(g, k), float) for k in ("C", "Q", "D"))):
+        K = np.array([D * C / Q, C / Q + D])
+        A = np.zeros((2 + d, 2 + d))  # e, v, then the commands of the last d samples
+        A[0, :2], A[1, :2] = (1.0, dt), (0.0, 1.0)
+        A[0, 1 + d], A[1, 1 + d] = dt**2 / 2, dt  # the command in force: d samples old
+        A[2, :2] = -K
+        for j in range(1, d):
+            A[2 + j, 1 + j] = 1.0
+        want += list(np.log(np.linalg.eigvals(A).astype(complex)) / dt)
+    key = lambda z: (round(z.real, 3), round(z.imag, 3))
+    np.testing.assert_allclose(sorted(got, key=key), sorted(want, key=key), rtol=1e-6)
+    # an output path that is a file: one line, exit 2 (it was a traceback)
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(SystemExit) as err:
+        cli.main(["analyze", "--out", str(tmp_path / "f"), "--no-progress"])
+    assert err.value.code == 2 and "not a folder" in capsys.readouterr().err

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from fsmc.app.args import file_path, out_dir
 
+import dataclasses
 import json
 import math
 import platform
@@ -37,6 +38,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
+from fsmc._files import OutputDir
 from fsmc.analysis import compare
 from fsmc.analysis.linear import is_paper_map, linearize
 from fsmc.model.controller import Controller
@@ -174,7 +176,7 @@ def _eq7_text(eq7, coordinates) -> str:
 def run_analysis(out_dir=DEFAULT_OUT, gains_sets: Mapping[str, Gains] | None = None,
                  plant: Plant | None = None, controllers=None, progress: bool = True, *,
                  x64: bool = True, figures: bool = True, function_map: FunctionMap | None = None,
-                 coordinates=None, axes=None) -> dict:
+                 coordinates=None, axes=None, scenario=None) -> dict:
     """Linearise and analyse every (gain set, controller); write figures, ``analysis.json``
     and ``analysis.md`` to ``out_dir``; return what ``analysis.json`` holds (plus ``files``).
 
@@ -185,13 +187,21 @@ def run_analysis(out_dir=DEFAULT_OUT, gains_sets: Mapping[str, Gains] | None = N
     discretisation with an ideal sensor, `fsmc.analysis.compare.configurations`, with
     ``function_map``: default the paper's eq. 26 for n = 3, the identity for other n).
     ``coordinates``, ``axes``: n names each for the models' signals and the figures
-    (default `fsmc.analysis.coordinate_names`, `fsmc.analysis.axis_names`).
+    (default `fsmc.analysis.coordinate_names`, `fsmc.analysis.axis_names`). ``scenario``:
+    its sample time and RK4 substeps are the loop's (default 1e-4 s, 1; `fsmc.linearize`).
+    The folder is an `fsmc._files.OutputDir`: locked, every file written atomically, a link
+    or a file in its place refused.
     """
     from fsmc.viz import analysis_plots as aplots  # matplotlib only where figures are drawn
 
     start = time.perf_counter()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    with OutputDir(out_dir, ()) as out:
+        return _analyse(out, gains_sets, plant, controllers, progress, x64, figures,
+                        function_map, coordinates, axes, scenario, start, aplots)
+
+
+def _analyse(out, gains_sets, plant, controllers, progress, x64, figures, function_map,
+             coordinates, axes, scenario, start, aplots) -> dict:
     files: list[str] = []
     records: dict[str, dict[str, dict]] = {}
     eq7: dict[str, list] = {}
@@ -214,7 +224,7 @@ def run_analysis(out_dir=DEFAULT_OUT, gains_sets: Mapping[str, Gains] | None = N
         for gname, cname in bar:  # the linearisations (one compilation per controller)
             bar.set_postfix_str(f"{gname}: {cname}")
             model = linearize(plant, sets[gname].replace(), controller=ctrls[cname],
-                              coordinates=coordinates, axes=axes)
+                              scenario=scenario, coordinates=coordinates, axes=axes)
             models[gname][cname] = model
             # padded to one size: one compiled analysis for every estimator
             records.setdefault(gname, {})[cname] = compare.summarise(
@@ -232,11 +242,11 @@ def run_analysis(out_dir=DEFAULT_OUT, gains_sets: Mapping[str, Gains] | None = N
                     fig = aplots.bode_of(by_cfg, kind,
                                          title=f"{aplots.KINDS[kind][1]}: {gname}")
                     name = f"{stem}_{s}.png"
-                    fig.savefig(out / name, dpi=100)
+                    out.save_figure(name, fig, dpi=100)
                     files.append(name)
                 fig = aplots.pole_map_of(by_cfg, title=f"continuous-equivalent poles: {gname}")
                 name = f"poles_{s}.png"
-                fig.savefig(out / name, dpi=100)
+                out.save_figure(name, fig, dpi=100)
                 files.append(name)
     result = {
         "settings": {
@@ -247,7 +257,10 @@ def run_analysis(out_dir=DEFAULT_OUT, gains_sets: Mapping[str, Gains] | None = N
             "gain_sets": {g: {k: np.asarray(getattr(v, k)) for k in Gains.specs()} for g, v in sets.items()},
             "controllers": {k: {"estimator": c.estimator, "dob_discretisation": c.dob_discretisation,
                                 "reaching": c.reaching, "saturation": c.saturation,
-                                "ideal_sensor": c.ideal_sensor} for k, c in ctrls.items()},
+                                "ideal_sensor": c.ideal_sensor, "delay": c.delay,
+                                "sensor_location": c.sensor_location,
+                                "roles": list(c.roles_for(n))} for k, c in ctrls.items()},
+            "dt": float(first.dt), "n_sub": 1 if scenario is None else int(scenario.n_sub),
             "n": n, "coordinates": list(coords), "axes": list(axis_names),
             "operating_point": "at rest on a zero reference; quantiser as identity",
             "dtype": "float64" if x64 else "float32", "jax": jax.__version__,
@@ -256,8 +269,8 @@ def run_analysis(out_dir=DEFAULT_OUT, gains_sets: Mapping[str, Gains] | None = N
         "eq7_sampled_poles": eq7,
         "results": records,
     }
-    (out / "analysis.json").write_text(json.dumps(compare.jsonable(result), indent=1,
-                                                  allow_nan=False) + "\n")
+    out.write_text("analysis.json", json.dumps(compare.jsonable(result), indent=1,
+                                               allow_nan=False) + "\n")
     md = ["# Frequency-domain analysis", "",
           "Linearised at rest (the simulator's step, `fsmc.linearize`); poles are "
           "continuous equivalents log(z)/dt [1/s], each shown once with its multiplicity; "
@@ -274,7 +287,7 @@ def run_analysis(out_dir=DEFAULT_OUT, gains_sets: Mapping[str, Gains] | None = N
           "singular value of S and T; the delay margin (extra delay at the plant input, every "
           "channel).", "",
           compare.robustness_table_markdown(records), ""]
-    (out / "analysis.md").write_text("\n".join(md))
+    out.write_text("analysis.md", "\n".join(md))
     files += ["analysis.json", "analysis.md"]
     result = compare.jsonable(result)
     result["files"] = files
@@ -352,7 +365,8 @@ def _run(args) -> int:
         if args.study is not None:
             from fsmc.studies import study as fstudy
 
-            st = fstudy.load(args.study)
+            with jax.enable_x64(True):  # the study's numbers as written (the analysis is float64)
+                st = fstudy.load(args.study)
         elif kind == "study":
             raise ValueError("--plant study needs a STUDY")
         n = int(np.shape((st.plant() if st is not None else paper_plant()).mass)[-1])
@@ -373,10 +387,19 @@ def _run(args) -> int:
         base = st.plant().replace() if st is not None else paper_plant()
         plant = compare.exact_model(base) if kind == "exact" else base.replace(quantum=0.0)
         fields = {"ideal_sensor": args.sensor == "ideal"}
+        if st is not None:  # the study's controller (delay, sensor side, reaching law, roles,
+            # ...) for every estimator and DOB form the analysis compares
+            own = st.controller()
+            fields = {**{f.name: getattr(own, f.name) for f in dataclasses.fields(own)
+                         if f.name not in ("estimator", "dob_discretisation")}, **fields}
         if fm is not None:
             fields["function_map"] = fm
         ctrls = compare.configurations(**fields)
-        result = run_analysis(args.out, sets, plant, ctrls, progress=not args.no_progress,
-                              coordinates=coords, axes=axes)
+        try:
+            result = run_analysis(args.out, sets, plant, ctrls, progress=not args.no_progress,
+                                  coordinates=coords, axes=axes,
+                                  scenario=None if st is None else st.scenario())
+        except ValueError as err:  # an unusable --out (fsmc._files.OutputError), a full disk
+            args.parser.error(str(err))
     print(f"wrote {len(result['files'])} files to {args.out} in {result['wall_time_s']:.1f} s")
     return 0
