@@ -8,6 +8,7 @@ quantum on one leg.
 import json
 import math
 
+import jax
 import numpy as np
 import pytest
 
@@ -201,3 +202,29 @@ def test_quantisation_kick_sizes_at_the_paper_gains():
     np.testing.assert_allclose(np.diag(dob), -mn * ((c + g) * w + d * (c + w)) * qs, rtol=1e-5)
     off = ~np.eye(3, dtype=bool)
     assert np.all(np.abs(prev[off]) < 1e-9) and np.all(np.abs(dob[off]) < 1e-9)
+
+
+def test_a_study_of_another_machine_gets_its_names_and_map(tmp_path):
+    """fsmc reproduce on a study of n != 3 axes (it crashed in the figures after simulating):
+    per-coordinate metrics named after the machine, figures of n rows; the function-space
+    control output is the machine's J @ F."""
+    from fsmc import plots
+
+    (tmp_path / "g.toml").write_text("[machine]\nname = 'gantry'\n[scenario]\nhorizon = 0.02\n")
+    assert cli.main(["reproduce", str(tmp_path / "g.toml"), "--out", str(tmp_path / "o"),
+                     "--no-progress"]) == 0
+    res = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert res["settings"]["machine"] == "gantry" and res["settings"]["n"] == 2
+    assert {"rms_error_position", "rms_error_skew"} <= set(res["runs"][0])
+    assert "RMS skew [nm]" in (tmp_path / "o" / "metrics.md").read_text()
+    m = fsmc.machines.get("gantry")
+    sc = m.scenario.replace(**{k: np.asarray(getattr(m.scenario, k))[:200]
+                               for k in ("q_ref", "qd_ref", "qdd_ref", "f_dis", "f_ref")})
+    traj = fsmc.simulate(m.plant, m.gains, sc, controller=m.controller(), key=jax.random.key(0))
+    fig = plots.function_error_force(traj, machine=m, stride=1)
+    want = np.asarray(traj.force) @ np.asarray(m.function_map.matrix).T
+    for i in range(2):  # row i: error (left), control output per sample (right)
+        np.testing.assert_allclose(fig.axes[2 * i + 1].lines[0].get_ydata(), want[:, i], rtol=1e-12)
+    assert fig.axes[3].get_ylabel() == "skew\nJ F [N]"
+    with pytest.raises(ValueError, match="n = 2 axes need its names and role map"):
+        plots.function_error_force(traj)

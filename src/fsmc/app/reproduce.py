@@ -191,16 +191,23 @@ def _fmt(x: float) -> str:
     return f"{x:.3g}"
 
 
-def metrics_table(records: list[dict]) -> str:
+def metrics_table(records: list[dict], coordinates=None) -> str:
     """A Markdown table of run records (each with estimator, sensor and the keys of
-    `fsmc.metrics.summary`): errors in nm, forces in N."""
-    head = ("| estimator | sensor | RMS error [nm] | RMS z [nm] | RMS AM3 [nm] | RMS BM2 [nm] "
-            "| max error [nm] | RMS force [N] | chattering [N] | diverged |")
+    `fsmc.metrics.summary`, per coordinate named by ``coordinates``: default the paper's
+    `fsmc.metrics.PAPER_COORDINATES`; `fsmc.machines.machine.Name`s give their units):
+    errors in nm (nrad), forces in N."""
+    coords = list(metrics.PAPER_COORDINATES if coordinates is None else coordinates)
+    names = [c["name"] if isinstance(c, dict) else getattr(c, "name", c) for c in coords]
+    units = [c.get("unit", "m") if isinstance(c, dict) else getattr(c, "unit", "m") for c in coords]
+    shown = {"z": "z", "rot_AM3": "AM3", "rot_BM2": "BM2"}
+    head = ("| estimator | sensor | RMS error [nm] | "
+            + " | ".join(f"RMS {shown.get(c, c)} [n{u}]" for c, u in zip(names, units))
+            + " | max error [nm] | RMS force [N] | chattering [N] | diverged |")
     rule = "|" + "---|" * (head.count("|") - 1)
     rows = [head, rule]
     for r in records:
-        nm = [_fmt(1e9 * r[k]) for k in ("rms_error", "rms_error_z", "rms_error_rot_AM3",
-                                         "rms_error_rot_BM2", "max_error")]
+        nm = [_fmt(1e9 * r[k]) for k in ("rms_error", *(f"rms_error_{c}" for c in names),
+                                         "max_error")]
         rows.append(f"| {r['estimator']} | {r['sensor']} | " + " | ".join(nm)
                     + f" | {_fmt(r['rms_force'])} | {_fmt(r['chattering'])} | "
                     + ("yes" if r["diverged"] else "no") + " |")
@@ -209,16 +216,26 @@ def metrics_table(records: list[dict]) -> str:
 
 def _markdown(result: dict) -> str:
     s = result["settings"]
+    if s["study"] is None:
+        scenario = (f"Scenario: `fsmc.paper_scenario(horizon={s['horizon']})` (dt = {s['dt']} s, "
+                    f"{s['n_steps']} samples; every leg follows 2e-6 sin(t) m; white-noise leg "
+                    f"disturbance of std 2 N held 1 ms), key {s['key']} for every run, "
+                    f"paper gains and plant, {s['dtype']}. Error: function-space phi - phi_ref "
+                    "of the true state (eq. 26); chattering: mean |F_k - F_(k-1)| over samples "
+                    "and legs.")
+    else:
+        scenario = (f"System: the study `{s['study']}` (machine `{s['machine']}`, n = {s['n']}; "
+                    f"its plant, start gains and scenario: dt = {s['dt']} s, {s['n_steps']} "
+                    f"samples), key {s['key']} for every run, {s['dtype']}. Error: "
+                    "function-space phi - phi_ref of the true state (the machine's role map); "
+                    "chattering: mean |F_k - F_(k-1)| over samples and axes.")
     lines = [
-        "# Paper reproduction: function-space SMC of the three-legged manipulator",
+        "# Paper reproduction: function-space SMC of the three-legged manipulator"
+        if s["study"] is None else f"Estimator comparison on the study `{s['study']}`",
         "",
-        f"Scenario: `fsmc.paper_scenario(horizon={s['horizon']})` (dt = {s['dt']} s, "
-        f"{s['n_steps']} samples; every leg follows 2e-6 sin(t) m; white-noise leg "
-        f"disturbance of std 2 N held 1 ms), key {s['key']} for every run, "
-        f"paper gains and plant, {s['dtype']}. Error: function-space phi - phi_ref of the "
-        "true state (eq. 26); chattering: mean |F_k - F_(k-1)| over samples and legs.",
+        scenario,
         "",
-        metrics_table(result["runs"]),
+        metrics_table(result["runs"], s.get("coordinates")),
         "",
         "## Robot-space vs function-space DOB",
         "",
@@ -241,13 +258,28 @@ def _markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-def write_figures(runs: dict[str, dict], out_dir, stride: int = PLOT_STRIDE) -> list[str]:
+def write_figures(runs: dict[str, dict], out_dir, stride: int = PLOT_STRIDE, *,
+                  machine=None) -> list[str]:
     """Save the Figs. 2-5 of `FIGURE_ESTIMATORS` and one comparison per sensor as PNGs
-    (``out_dir``: a folder or an open `fsmc._files.OutputDir`); returns the file names."""
+    (``out_dir``: a folder or an open `fsmc._files.OutputDir`); returns the file names.
+    ``machine``: the `fsmc.Machine` whose names and role map label the figures (None: the
+    paper's legs and eq. 26)."""
     from fsmc import plots  # matplotlib only where figures are drawn
 
     with _output(out_dir) as out:
-        return _write_figures(runs, out, stride, plots)
+        return _write_figures(runs, out, stride, plots, machine)
+
+
+def figure_machine(study):
+    """The machine that labels a study's figures: None (the paper's labels) for the paper's
+    three legs under eq. 26, else the study's machine."""
+    if study is None:
+        return None
+    m = study.machine()
+    if m.n == 3 and m.function_map.is_linear and np.allclose(
+            np.asarray(m.function_map.matrix), np.asarray(EQ26), rtol=0, atol=1e-12):
+        return None
+    return m
 
 
 @contextlib.contextmanager
@@ -259,14 +291,14 @@ def _output(out_dir):
             yield out
 
 
-def _write_figures(runs, out, stride, plots) -> list[str]:
+def _write_figures(runs, out, stride, plots, machine=None) -> list[str]:
     files = []
     for est in FIGURE_ESTIMATORS:
         key = label(est, "quantised")
         if key not in runs:
             continue
         figs = plots.paper_figures(runs[key]["trajectory"], f"{est}: {DESCRIPTIONS[est]}",
-                                   stride=stride)
+                                   stride=stride, machine=machine)
         for fig_id, fig in figs.items():
             name = f"{FIGURE_NAMES[fig_id]}_{est}.png"
             out.save_figure(name, fig)
@@ -276,7 +308,7 @@ def _write_figures(runs, out, stride, plots) -> list[str]:
         if trajs:
             # dob_robot dashed: with equal g it coincides with dob_function (docs/model.md sec. 4)
             fig = plots.comparison(trajs, f"{sensor} position sensor", stride=stride,
-                                   linestyles={"dob_robot": (0, (4, 3))})
+                                   linestyles={"dob_robot": (0, (4, 3))}, machine=machine)
             name = f"comparison_{sensor}.png"
             out.save_figure(name, fig)
             files.append(name)
@@ -303,6 +335,11 @@ def run_reproduction(out_dir="results/paper", horizon: float = 10.0, key: int = 
 
 def _run_reproduction(out, horizon, key, progress, x64, study=None) -> dict:
     start = time.perf_counter()
+    machine = figure_machine(study)
+    if machine is not None:  # its names and map label the figures: checked before any run
+        from fsmc.viz.plots import Labels
+
+        Labels(machine.n, machine)
     with jax.enable_x64(x64):
         system = {} if study is None else dict(
             plant=study.plant(), gains=study.gains0(), scenario=study.scenario(),
@@ -310,18 +347,23 @@ def _run_reproduction(out, horizon, key, progress, x64, study=None) -> dict:
         scenario = paper_scenario(horizon) if study is None else study.scenario()
         runs = simulate_runs(horizon, key, x64=x64, progress=progress, **system)
         sim_time = time.perf_counter() - start
+        coords = None if machine is None else machine.coordinate_names
         records = [{"estimator": r["estimator"], "sensor": r["sensor"],
-                    "wall_time_s": r["wall_time_s"], **metrics.summary(r["trajectory"])}
+                    "wall_time_s": r["wall_time_s"], **metrics.summary(r["trajectory"], coords)}
                    for r in runs.values()]
     placement = {
         s: placement_difference(runs[label("dob_robot", s)]["trajectory"],
                                 runs[label("dob_function", s)]["trajectory"])
         for s in SENSORS
     }
-    files = write_figures(runs, out)
+    files = write_figures(runs, out, machine=machine)
     result = {
         "settings": {
             "study": None if study is None else study.name,
+            "machine": None if study is None else study.machine().name,
+            "n": int(scenario.n),
+            "coordinates": None if machine is None else [
+                {"name": c.name, "unit": c.unit} for c in machine.coordinates],
             "horizon": float(horizon), "key": int(key), "dt": float(scenario.dt),
             "n_steps": scenario.n_steps, "dtype": "float64" if x64 else "float32",
             "estimators": list(ESTIMATORS), "sensors": list(SENSORS),
