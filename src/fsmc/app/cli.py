@@ -309,5 +309,18 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The ``fsmc`` command: `main`, then exit with its code. After Ctrl-C (code 130) it leaves
+    without the interpreter's shutdown: with XLA's threads still running, that shutdown ended
+    in a segmentation fault after the "interrupted" line (``fsmc tune`` and ``fsmc sweep``,
+    4 of 5 tries); every output file is already written and closed by then."""
+    code = main()
+    if code == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
