@@ -39,3 +39,25 @@ def test_gradient_matches_central_differences(estimator):
         fd = (float(f(xp, estimator)) - float(f(xm, estimator))) / (2 * h)
         ad = float(jnp.dot(grad[name], v))
         assert abs(ad - fd) <= 1e-5 + 1e-4 * abs(fd), (name, ad, fd)
+
+
+def test_a_metric_that_is_zero_throughout_has_a_zero_gradient_not_nan():
+    """A run that tracks exactly (an axis held where it starts, no friction or gravity): the
+    RMS error and force are 0 for all nearby gains, so the gradient is 0 (central differences);
+    sqrt's infinite slope at 0 made it NaN."""
+    plant = fsmc.Plant.create(mass=[2.0, 2.4], force_limit=200.0)
+    ctrl = fsmc.Controller(function_map=fsmc.FunctionMap.identity(2))
+    z = np.zeros((100, 2))
+    sc = fsmc.Scenario.from_arrays(1e-4, z + 1e-3, z, z, z)
+    gains = fsmc.Gains.create(2)
+    for metric in ("rms_error", "rms_force"):
+        for mode in ("forward", "reverse"):
+            v, g = fsmc.value_and_grad(plant, gains, sc, controller=ctrl, metric=metric, mode=mode)
+            assert float(v) == 0.0
+            for k in ("C", "D", "g", "g_v"):
+                np.testing.assert_array_equal(np.asarray(g[k]), 0.0, err_msg=f"{metric} {mode} {k}")
+    grad = jax.grad(lambda gg: fsmc.metrics.rms_error(fsmc.simulate(plant, gg, sc, controller=ctrl)))(gains)
+    np.testing.assert_array_equal(np.asarray(grad.C), 0.0)
+    bump = lambda c: float(fsmc.evaluate(plant, gains.replace(C=c), sc, controller=ctrl)["rms_error"])
+    C = np.asarray(gains.C)
+    assert bump(C * 1.01) == bump(C * 0.99) == 0.0  # the central difference is 0

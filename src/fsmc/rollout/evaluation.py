@@ -22,6 +22,7 @@ from fsmc.model.environment import Environment
 from fsmc.model.gains import Gains
 from fsmc.model.plant import Plant
 from fsmc.model.scenario import Scenario
+from fsmc.rollout.metrics import safe_sqrt
 from fsmc.model.lanes import each, total, zeros as lane_zeros
 from fsmc.rollout.driver import default_segment, rollout
 from fsmc.rollout.step import Loop
@@ -86,15 +87,15 @@ def _finish(acc: dict, n: int, n_axes: int) -> dict:
     """Means over the n samples and the n_axes axes or the coordinates each metric covers."""
     out = {}
     if "e2" in acc:
-        out["rms_error"] = jnp.sqrt(total(acc["e2"]) / (len(acc["e2"]) * n))
+        out["rms_error"] = safe_sqrt(total(acc["e2"]) / (len(acc["e2"]) * n))
     if "e_max" in acc:
         out["max_error"] = functools.reduce(jnp.maximum, acc["e_max"])
     if "f2" in acc:
-        out["rms_force"] = jnp.sqrt(total(acc["f2"]) / (n_axes * n))
+        out["rms_force"] = safe_sqrt(total(acc["f2"]) / (n_axes * n))
     if "df" in acc:
         out["chattering"] = total(acc["df"]) / (n_axes * max(n - 1, 1))
     if "ferr2" in acc:
-        out["force_error"] = jnp.sqrt(total(acc["ferr2"]) / (len(acc["ferr2"]) * n))
+        out["force_error"] = safe_sqrt(total(acc["ferr2"]) / (len(acc["ferr2"]) * n))
     return out
 
 

@@ -14,6 +14,15 @@ from fsmc.rollout.simulation import Trajectory
 PAPER_COORDINATES = ("z", "rot_AM3", "rot_BM2")  # the names of eq. 26's coordinates in reports
 
 
+def safe_sqrt(x: jax.Array) -> jax.Array:
+    """``sqrt(x)`` of a mean square, with the derivative 0 where ``x`` is exactly 0 (an error
+    or force that is zero throughout: the RMS is then flat or has a kink, and 0 is its
+    derivative or a subgradient); plain sqrt's infinite slope there times a zero tangent
+    gave NaN gradients. NaN stays NaN."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), x * 0.0)
+
+
 def coordinate_names(n: int) -> tuple[str, ...]:
     """Default names of n function coordinates: ``phi1 .. phin``."""
     return tuple(f"phi{i + 1}" for i in range(n))
@@ -37,12 +46,12 @@ def _select(x, roles, role: str):
 def rms_error(traj: Trajectory, roles=None) -> jax.Array:
     """RMS over time and the n function coordinates (with ``roles``, a controller's
     `fsmc.Controller.roles`: over its motion coordinates)."""
-    return jnp.sqrt(jnp.mean(_select(tracking_error(traj), roles, "motion") ** 2))
+    return safe_sqrt(jnp.mean(_select(tracking_error(traj), roles, "motion") ** 2))
 
 
 def rms_error_per_coordinate(traj: Trajectory) -> jax.Array:
     """RMS over time of each function coordinate (n,)."""
-    return jnp.sqrt(jnp.mean(tracking_error(traj) ** 2, axis=-2))
+    return safe_sqrt(jnp.mean(tracking_error(traj) ** 2, axis=-2))
 
 
 def max_error(traj: Trajectory, roles=None) -> jax.Array:
@@ -58,7 +67,7 @@ def max_error_per_coordinate(traj: Trajectory) -> jax.Array:
 
 def rms_force(traj: Trajectory) -> jax.Array:
     """RMS applied force over time and axes [N] (control effort)."""
-    return jnp.sqrt(jnp.mean(traj.force**2))
+    return safe_sqrt(jnp.mean(traj.force**2))
 
 
 def chattering(traj: Trajectory) -> jax.Array:
@@ -104,4 +113,4 @@ def force_error(traj: Trajectory, f_ref: jax.Array, function_map=None, roles=Non
     fm = PAPER_MAP if function_map is None else function_map
     fm.check_size(traj.q.shape[-1], "the trajectory")
     f_phi = jax.vmap(fm.to_function)(traj.q, traj.f_env)
-    return jnp.sqrt(jnp.mean(_select(f_phi - f_ref, roles, "force") ** 2))
+    return safe_sqrt(jnp.mean(_select(f_phi - f_ref, roles, "force") ** 2))
