@@ -398,3 +398,15 @@ def test_a_map_singular_at_the_runs_precision_is_refused():
     for name in fsmc.machines.names():  # the shipped maps pass in float32
         with jax.enable_x64(False):
             fsmc.machines.get(name).controller().function_map.check_precision()
+
+
+@pytest.mark.parametrize("phi, match", [
+    (lambda q: q.astype(jnp.complex64 if q.dtype == jnp.float32 else jnp.complex128) * (1 + 1j),
+     "phi of dtype complex"),
+    (lambda q: (q > 0).astype(jnp.int32), "phi of dtype int32"),
+])
+def test_a_nonlinear_map_of_complex_or_integer_values_is_refused_by_name(phi, match):
+    ctrl = fsmc.Controller(function_map=fsmc.FunctionMap.nonlinear(phi))
+    with pytest.raises(ValueError, match=match):
+        fsmc.simulate(fsmc.paper_plant(), fsmc.paper_gains(), fsmc.paper_scenario(horizon=0.01),
+                      controller=ctrl)

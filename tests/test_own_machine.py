@@ -360,3 +360,18 @@ def test_analyze_reads_a_saved_result_as_one_set_named_after_the_file(tmp_path):
     (tmp_path / "pair.toml").write_text('[machine]\nname = "bilateral"\n')
     with pytest.raises(ValueError, match=r"pair.toml: the gains have n = 2 coordinates but the machine has n = 3 axes"):
         analyze.load_gains(tmp_path / "pair.toml", 3)
+
+
+def test_a_gains_file_of_numbers_broadcasts_to_the_machines_coordinates(tmp_path):
+    """Numbers only: each applies to every coordinate of the machine it is loaded for (as in
+    a study's own [gains] table); lists keep their own n, checked against the machine's."""
+    (tmp_path / "scalar.toml").write_text("C = 40.0\nD = 60.0\n")
+    g = fsmc.load_gains(tmp_path / "scalar.toml", 2)
+    np.testing.assert_array_equal(np.asarray(g.C), [40.0, 40.0])
+    np.testing.assert_array_equal(np.asarray(g.D), [60.0, 60.0])
+    assert fsmc.load_gains(tmp_path / "scalar.toml").n == 3  # no machine given: the paper's
+    (tmp_path / "s.toml").write_text("[machine]\nname = 'gantry'\n[gains]\nfile = 'scalar.toml'\n")
+    np.testing.assert_array_equal(np.asarray(fstudy.load(tmp_path / "s.toml").gains0().C), [40.0, 40.0])
+    (tmp_path / "lists.toml").write_text("C = [40.0, 41.0, 42.0]\n")
+    with pytest.raises(ValueError, match="the gains have n = 3 coordinates but the machine has n = 2"):
+        fsmc.load_gains(tmp_path / "lists.toml", 2)

@@ -88,8 +88,9 @@ def run(args) -> int:
             else:
                 st = fstudy.load(args.source)
                 name = safe_name(src.stem) if src is not None else "paper"
-            gains = load_gains(gains_file) if gains_file else st.gains0()
             plant, controller, scenario = st.plant(), st.controller(), st.scenario()
+            # numbers only in a gains file broadcast to the study's n coordinates
+            gains = load_gains(gains_file, plant.n) if gains_file else st.gains0()
             env = st.environment()
             if gains.n != plant.n:
                 raise ValueError(f"--gains {gains_file}: the gains have n = {gains.n} coordinates "

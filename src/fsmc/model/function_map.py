@@ -237,6 +237,11 @@ class FunctionMap:
                 raise ValueError(f"the nonlinear function map gives phi of shape {shape} for a q "
                                  f"of shape ({n},), but {where} has n = {n} axes: phi must map "
                                  f"(n,) to (n,)")
+            dtype = getattr(out, "dtype", None)
+            if dtype is None or not jnp.issubdtype(dtype, jnp.floating):
+                raise ValueError(f"the nonlinear function map gives phi of dtype {dtype} for a real "
+                                 f"q of dtype {jnp.result_type(float)}: phi must return real "
+                                 "floating values of q's precision")
 
     @functools.cached_property
     def inverse_matrix(self) -> tuple[tuple[float, ...], ...]:

@@ -225,9 +225,10 @@ def load_gains(path, n: int | None = None) -> Gains:
     """Gains from a saved result, a ``fsmc tune`` result.json, a study or gains TOML, or a
     mapping file (module docstring). A study's gains are its machine's start gains with its
     ``[gains]`` table applied (what ``fsmc tune`` starts from); a TOML of only gain fields or
-    only a ``[gains]`` table is a gains file of the paper's machine. A file whose gains refer
-    back to itself (``file = ...``) and a file with no gains are errors naming it. ``n``: the
-    machine's axes, which the gains' coordinates must match."""
+    only a ``[gains]`` table is a gains file of the machine it is loaded for: numbers only
+    broadcast to its ``n`` coordinates (the paper's three without ``n``), lists give their own
+    n. A file whose gains refer back to itself (``file = ...``) and a file with no gains are
+    errors naming it. ``n``: the machine's axes, which the gains' coordinates must match."""
     path = Path(path)
     chain = _LOADING.get()
     try:
@@ -239,7 +240,7 @@ def load_gains(path, n: int | None = None) -> Gains:
                          f"({' -> '.join(str(p) for p in chain + (here,))})")
     token = _LOADING.set(chain + (here,))
     try:
-        gains = _load_gains(path)
+        gains = _load_gains(path, n)
     finally:
         _LOADING.reset(token)
     if n is not None and gains.n != n:
@@ -248,7 +249,15 @@ def load_gains(path, n: int | None = None) -> Gains:
     return gains
 
 
-def _load_gains(path: Path) -> Gains:
+def _from_mapping(mapping, where: str, n: int | None) -> Gains:
+    """`gains_from_mapping` for a file: a mapping of numbers only takes the machine's ``n``
+    (numbers broadcast to every coordinate); one with lists keeps the lists' n (checked
+    against ``n`` by `load_gains`)."""
+    lists = isinstance(mapping, dict) and any(isinstance(v, list) for v in mapping.values())
+    return gains_from_mapping(mapping, where, n=None if lists else n)
+
+
+def _load_gains(path: Path, n: int | None = None) -> Gains:
     if path.suffix.lower() == ".toml":
         if not path.is_file():
             raise ValueError(f"{str(path)!r} does not exist or is not a file")
@@ -267,14 +276,14 @@ def _load_gains(path: Path) -> Gains:
                              "or a [gains] table)")
         if "file" in table:  # a gains table on top of another file's gains
             table = dict(table)
-            base = load_gains(path.parent / str(table.pop("file")))
+            base = load_gains(path.parent / str(table.pop("file")), n)
             table = {**gains_dict(base), **table}
-        return gains_from_mapping(table, f"{path}: [gains]")
+        return _from_mapping(table, f"{path}: [gains]", n)
     data = _read_json(path)
     if isinstance(data, dict) and data.get("format") == FORMAT:
         return load_result(path).gains
     if isinstance(data, dict) and data.get("format") == GAINS_FORMAT:
-        return gains_from_mapping(data.get("gains"), f"{path}: gains")
+        return _from_mapping(data.get("gains"), f"{path}: gains", n)
     if isinstance(data, dict) and isinstance(data.get("format"), str) and (
             data["format"].startswith(("fsmc.TuneResult/", "fsmc.Gains/"))):
         raise ValueError(f"{path}: format {data['format']!r} is not one this version reads "
@@ -282,7 +291,7 @@ def _load_gains(path: Path) -> Gains:
     if isinstance(data, dict) and isinstance(data.get("gains"), dict) and "tuned" in data["gains"]:
         return gains_from_mapping(data["gains"]["tuned"], f"{path}: gains.tuned")
     if isinstance(data, dict) and data and set(data) <= set(DEFAULTS):
-        return gains_from_mapping(data, str(path))
+        return _from_mapping(data, str(path), n)
     raise ValueError(f"{path}: no gains found (expected a saved TuneResult, a fsmc tune "
                      "result.json, a [gains] table or a mapping of gain fields)")
 
