@@ -87,6 +87,20 @@ def is_number_like(value: Any) -> bool:
     return arr.dtype.kind in "fiu"
 
 
+def _check_float32_range(value, where: str) -> None:
+    """A finite value past float32's range (JAX's default precision) would read as inf or 0
+    and be refused, or used, as that: name the value written instead."""
+    with np.errstate(over="ignore", under="ignore"):
+        wide = np.asarray(value, dtype=np.float64)
+    tiny, big = np.finfo(np.float32).smallest_subnormal, np.finfo(np.float32).max
+    lost = np.isfinite(wide) & ((np.abs(wide) > big) | ((wide != 0) & (np.abs(wide) < tiny)))
+    if np.any(lost):
+        bad = float(wide[lost].ravel()[0])
+        raise ValueError(f"{where} = {bad!r} is out of float32's range (magnitudes {tiny:.1e} "
+                         f"to {big:.1e}); rescale it, or run in float64 (JAX_ENABLE_X64=1, or "
+                         "jax.config.update('jax_enable_x64', True))")
+
+
 def coerce(value: Any, shape: tuple | None, where: str = "value", n: int | None = None) -> Any:
     """A float array of the default dtype; a scalar is broadcast to ``shape`` (with the axis
     count ``n`` where the shape says `N`; a scalar stays a scalar while n is unknown).
@@ -102,6 +116,8 @@ def coerce(value: Any, shape: tuple | None, where: str = "value", n: int | None 
             if hasattr(value, "dtype"):
                 kind = f"array of dtype {value.dtype}"
             raise ValueError(f"{where} must be a real number or array of real numbers, got {kind}: {value!r}")
+        if not jax.config.jax_enable_x64 and not isinstance(value, jax.Array):
+            _check_float32_range(value, where)
         arr = jnp.asarray(value, dtype=float)
     if shape and arr.ndim == 0 and (N not in shape or n is not None):
         arr = jnp.broadcast_to(arr, concrete(shape, n))

@@ -310,7 +310,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--gains", type=file_path, default=None, metavar="FILE",
                    help="gains file: a study or gains TOML, a saved result or gains JSON, a "
                    "JSON file with a 'gains' mapping {field: [n values]}, or a tune job's "
-                   "result.json (its paper, random_search and tuned sets); default: the paper "
+                   "result.json (its paper and tuned sets and one per baseline it ran: random, cmaes, tpe); default: the paper "
                    "gains and C 400, D 600, g 2200 and 2000")
     p.add_argument("--out", type=out_dir, default=DEFAULT_OUT, metavar="DIR",
                    help="output folder (default: %(default)s)")

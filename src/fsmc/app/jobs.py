@@ -337,6 +337,6 @@ def _run_tune_study(study: Study, out: OutputDir, progress: bool, tune_plots) ->
     machine = study.machine()
     files.append(out.save_figure("holdout.png", tune_plots.holdout_trajectories(
         before, after, "held-out disturbance, nominal plant",
-        coordinates=[c.label for c in machine.coordinates], axes_names=machine.axis_names)))
+        coordinates=machine.coordinates, axes_names=machine.axis_names)))
     result["files"] = files
     return result

@@ -104,7 +104,8 @@ class Machine:
         """A `fsmc.Controller` with this machine's role map, its roles and ``options``."""
         if self.roles is not None:
             options.setdefault("roles", self.roles)
-        return Controller(function_map=self.function_map, **options)
+        options.setdefault("function_map", self.function_map)  # another map may be given
+        return Controller(**options)
 
     def replace(self, **fields) -> "Machine":
         return dataclasses.replace(self, **fields)

@@ -317,8 +317,9 @@ def tracking(trajs: Mapping[str, object], title: str = "", *, stride: int | None
         for j in range(n):
             axes[n].plot(t[::s], force[::s, j], color=f"C{c}", lw=0.6, ls=_style(j),
                          alpha=0.8)
-    for i, name in enumerate(coordinates):
-        axes[i].set_ylabel(f"{name}\nphi - phi_ref [nm]")
+    for i, c in enumerate(coordinates):  # names, or `fsmc.machines.machine.Name`s with units
+        name, unit = getattr(c, "name", c), getattr(c, "unit", "m")
+        axes[i].set_ylabel(f"{name}\nphi - phi_ref [n{unit}]")
         if linthresh_nm is not None:
             axes[i].set_yscale("symlog", linthresh=linthresh_nm)
     axes[n].set_ylabel("axis forces F [N]")
