@@ -205,10 +205,14 @@ def test_the_command_refuses_a_record_before_it_makes_a_folder_and_flags_a_bad_f
     F = np.full(400, 2.0)
     q = rigid_record(F, mass=2.0, viscous=10.0, coulomb=1.0, gravity_load=2.0, v_s=1e-3)
     rec.write_bytes(record_bytes({"q_meas": q, "force": F[:, None]}, DT, "csv"))
-    with pytest.warns(UserWarning):
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the command says it once, as its own line
         code = cli.main(["identify", str(rec), "--out", str(out), "--no-progress"])
     assert code == 1
     err = capsys.readouterr().err
     assert "does not determine mass[1], viscous[1], coulomb[1]" in err
+    assert err.count("does not determine") == 1
     report = json.loads((out / "identify.json").read_text())
     assert report["std"]["mass"] == [None] and "mass[1]" in report["undetermined"]

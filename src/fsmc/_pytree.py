@@ -15,6 +15,7 @@ factories; value checks happen in `fsmc.rollout.validate` at the public entry po
 from __future__ import annotations
 
 import dataclasses
+import math
 import numbers
 from typing import Any
 
@@ -87,18 +88,26 @@ def is_number_like(value: Any) -> bool:
     return arr.dtype.kind in "fiu"
 
 
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
 def _check_float32_range(value, where: str) -> None:
-    """A finite value past float32's range (JAX's default precision) would read as inf or 0
-    and be refused, or used, as that: name the value written instead."""
-    with np.errstate(over="ignore", under="ignore"):
+    """A finite value past float32's largest (JAX's default precision) would read as inf and
+    be refused as that: name the value written instead. (Values below float32's smallest
+    round to 0, as a signal's tails should; a field that must be positive refuses the 0.)"""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if not (math.isfinite(value) and abs(value) > _FLOAT32_MAX):
+            return
+        bad = float(value)
+    else:
         wide = np.asarray(value, dtype=np.float64)
-    tiny, big = np.finfo(np.float32).smallest_subnormal, np.finfo(np.float32).max
-    lost = np.isfinite(wide) & ((np.abs(wide) > big) | ((wide != 0) & (np.abs(wide) < tiny)))
-    if np.any(lost):
+        lost = np.isfinite(wide) & (np.abs(wide) > _FLOAT32_MAX)
+        if not lost.any():
+            return
         bad = float(wide[lost].ravel()[0])
-        raise ValueError(f"{where} = {bad!r} is out of float32's range (magnitudes {tiny:.1e} "
-                         f"to {big:.1e}); rescale it, or run in float64 (JAX_ENABLE_X64=1, or "
-                         "jax.config.update('jax_enable_x64', True))")
+    raise ValueError(f"{where} = {bad!r} is out of float32's range (largest {_FLOAT32_MAX:.2e}); "
+                     "rescale it, or run in float64 (JAX_ENABLE_X64=1, or "
+                     "jax.config.update('jax_enable_x64', True))")
 
 
 def coerce(value: Any, shape: tuple | None, where: str = "value", n: int | None = None) -> Any:

@@ -100,7 +100,7 @@ def load_gains(path, n: int = 3) -> dict[str, Gains]:
     from a JSON file ``{"gains": {field: [n values], ...}}``
     (one set, named after the file; a number stands for n equal values), or the
     ``result.json`` of ``fsmc tune``, whose ``"gains"`` maps set names (``paper``,
-    ``random_search``, ``tuned``) to such mappings. Missing fields take the default values
+    ``tuned`` and one per baseline it ran: ``random``, ``cmaes``, ``tpe``) to such mappings. Missing fields take the default values
     (`fsmc.Gains.create`, the paper's); an unknown field or a bad value is a `ValueError`
     naming it."""
     path = Path(path)
@@ -276,7 +276,8 @@ def _analyse(out, gains_sets, plant, controllers, progress, x64, figures, functi
           "continuous equivalents log(z)/dt [1/s], each shown once with its multiplicity; "
           "'at z = 0' counts pure delays.", "",
           compare.pole_table_markdown({c: {g: records[g][c] for g in sets} for c in ctrls}), "",
-          "Sampled-data poles of eq. 7 (no estimator, closed form, per coordinate): "
+          "Sampled-data poles of eq. 7 (no estimator, no computation delay, closed form, "
+          "per coordinate): "
           + _eq7_text(eq7, coords), "",
           "## Margins of each coordinate's loop (loop-at-a-time, at the plant input)", "",
           _margins_table(records), "",

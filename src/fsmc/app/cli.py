@@ -199,11 +199,19 @@ def _run_identify(args) -> int:
             sensor = st.controller().sensor_location  # where the study's axes are measured
             sc = st.scenario()
             step = float(sc.dt) / int(sc.n_sub)  # the study's integration step
-        r = identify_job.run_identification(data, args.out, plant0=plant0, names=names,
-                                            params=params, holdout=args.holdout,
-                                            segment=args.segment, progress=not args.no_progress,
-                                            sensor_location=sensor, n_sub=args.n_sub,
-                                            integration_step=step, iterations=args.iterations)
+        import warnings
+
+        from fsmc.identification.identify import IdentificationWarning
+
+        with warnings.catch_warnings():  # said once, below, as the command's own warning
+            warnings.simplefilter("ignore", IdentificationWarning)
+            r = identify_job.run_identification(data, args.out, plant0=plant0, names=names,
+                                                params=params, holdout=args.holdout,
+                                                segment=args.segment,
+                                                progress=not args.no_progress,
+                                                sensor_location=sensor, n_sub=args.n_sub,
+                                                integration_step=step,
+                                                iterations=args.iterations)
     except ValueError as err:
         args.parser.error(str(err))
     rms = ", ".join(f"{1e9 * v:.3g}" for v in r["validation_rms_m"] if v is not None)
@@ -215,9 +223,9 @@ def _run_identify(args) -> int:
         trouble.append(f"the fit did not converge in {args.iterations} iterations (raise "
                        "--iterations, or start closer with --start)")
     if r["undetermined"]:
-        trouble.append(f"the record does not determine {', '.join(r['undetermined'])} (kept at "
-                       "the start, standard deviation inf): fit fewer --params or record motion "
-                       "that excites them")
+        trouble.append(f"the record does not determine {', '.join(r['undetermined'])} (one of "
+                       "many values that fit equally well, standard deviation inf): fit fewer "
+                       "--params or record motion that excites them")
     for line in trouble:
         print(f"fsmc identify: warning: {line}", file=sys.stderr)
     return 1 if trouble else 0

@@ -92,9 +92,6 @@ def run(args) -> int:
             # numbers only in a gains file broadcast to the study's n coordinates
             gains = load_gains(gains_file, plant.n) if gains_file else st.gains0()
             env = st.environment()
-            if gains.n != plant.n:
-                raise ValueError(f"--gains {gains_file}: the gains have n = {gains.n} coordinates "
-                                 f"but the study's machine has n = {plant.n}")
             f_ref = jax.numpy.asarray(scenario.f_ref)[0]
             source = f"study {st.name}" + (f", gains {gains_file}" if gains_file else ", its start gains")
             ex = export.c_controller(plant, gains, controller, float(scenario.dt),

@@ -57,7 +57,7 @@ TUNE_FILES = ("result.json", "loss.png", "gains.png", "holdout.png", "convergenc
               "pareto.json", "pareto.png", RUN, STAGE_TUNE, STAGE_PARETO,
               "checkpoint/checkpoint.npz", "checkpoint/checkpoint.npz.tmp") + tuple(
     STAGE_BASELINE.format(m) for m in ("random", "cmaes", "tpe"))
-STAGE_FORMAT = 1
+STAGE_FORMAT = 2  # 2: run.json holds the system (tables and a digest of its numbers)
 
 
 def _gains_json(gains) -> dict:

@@ -62,6 +62,11 @@ REAL_PARAMS = tuple(p for p in REAL_AXIS.params if p not in AXIS.params)
 # fitted as an offset (a field whose rule allows either sign: the gravity load); the rest in log
 LINEAR = tuple(p for p in PARAMS if Plant.specs()[p].rule == "any")
 MODES = ("open_loop", "closed_loop")
+
+
+class IdentificationWarning(UserWarning):
+    """A fit whose result needs care: fields the record does not determine, or no
+    convergence (`Identification.undetermined`, ``converged``)."""
 FORMAT = "fsmc.Identification/1"
 
 
@@ -122,8 +127,9 @@ class Identification:
         return np.concatenate(out)
 
     def mahalanobis(self, plant: Plant) -> float:
-        """Squared Mahalanobis distance of ``plant``'s fitted fields from the estimate: about
-        chi-squared with P*n degrees of freedom if ``plant`` is the truth."""
+        """Squared Mahalanobis distance of ``plant``'s fitted fields from the estimate, over the
+        fields the record determines (not `undetermined`): about chi-squared with as many
+        degrees of freedom if ``plant`` is the truth."""
         d = self.to_normalised(plant) - self.to_normalised(self.plant)
         ok = np.isfinite(np.diag(self.covariance))  # the fields the record determines
         return float(d[ok] @ np.linalg.pinv(self.covariance[np.ix_(ok, ok)]) @ d[ok])
@@ -157,7 +163,8 @@ class Identification:
                 sd = np.asarray(self.std[f], float)
                 note = "  # +- " + ", ".join(f"{x:.3g}" for x in sd) + f" {sp.unit}"
                 if not np.all(np.isfinite(sd)):
-                    note += " (inf: not determined by the record, the start value kept)"
+                    note += (" (inf: not determined by the record; one of many values that "
+                             "fit it equally well)")
             lines.append(f"{f} = {val}{note}")
         return "\n".join(lines) + "\n"
 
@@ -212,7 +219,7 @@ GRAVITY = 9.81  # m/s^2: an offset parameter's scale is at least the weight of t
 
 
 def offset_scale(plant0: Plant, p: str) -> np.ndarray:
-    """The scale [N] of an offset parameter ``p`` (of `LINEAR`: the gravity load) in the
+    """The scale of an offset parameter ``p`` (of `LINEAR`: the gravity load, N) in the
     normalised parameters: ``max(|start|, weight of the axis's masses, 1 N)`` per axis. The
     trust region (`MAX_STEP`) moves it by at most half that per iteration, so a start of 0 N
     reaches the weight of a heavy axis in a few iterations (with a scale of 1 N a 5 kg axis
@@ -542,15 +549,16 @@ def identify(plant0: Plant, data: dict, params: Sequence[str] = PARAMS, *,
     undetermined = tuple(f"{p}[{j + 1}]" for i, p in enumerate(params) for j in range(n_axes)
                          if free.reshape(P, n_axes)[i, j])
     if undetermined:
-        warnings.warn(f"the record does not determine {', '.join(undetermined)} (axis numbers "
+        warnings.warn(IdentificationWarning(f"the record does not determine {', '.join(undetermined)} (axis numbers "
                       "from 1): their columns of the Jacobian vanish or are combinations of "
-                      "others, so they keep values the data cannot check (standard deviation "
-                      "inf). Fit fewer fields (params) or record motion that excites them "
+                      "others, so their values are one of many that fit equally well (standard "
+                      "deviation inf). Fit fewer fields (params) or record motion that excites them "
                       "(both directions of travel for coulomb against gravity_load, "
-                      "accelerations for mass).", stacklevel=2)
+                      "accelerations for mass)."), stacklevel=2)
     if not converged:
-        warnings.warn(f"the fit did not converge in {iterations} iterations (residual RMS "
-                      f"{hist[-1]:.3g} m): raise iterations or start closer", stacklevel=2)
+        warnings.warn(IdentificationWarning(
+            f"the fit did not converge in {iterations} iterations (residual RMS {hist[-1]:.3g} "
+            "m): raise iterations or start closer"), stacklevel=2)
     std = {}
     for i, p in enumerate(params):
         v = np.asarray(getattr(plant, p))
@@ -581,7 +589,10 @@ def _bread(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     there, a column of zeros (the mass of an axis that never accelerates) 0, where a plain
     pseudo-inverse reports a variance of zero. Returns the bread and a mask of the parameters
     with a component above 1e-3 along such a direction."""
-    _, sv, vt = np.linalg.svd(J, full_matrices=False)
+    # the singular values and right vectors of J are R's (J = Q R): a QR first keeps the SVD
+    # to the parameters' size (a dense open-loop Jacobian has many more rows than columns)
+    r = np.linalg.qr(J, mode="r") if J.shape[0] > J.shape[1] else J
+    _, sv, vt = np.linalg.svd(r, full_matrices=False)
     keep = sv > RANK_RTOL * sv[0] if sv.size and sv[0] > 0 else np.zeros(sv.shape, bool)
     v = vt[keep].T / sv[keep]
     null = vt[~keep]

@@ -241,7 +241,7 @@ class FunctionMap:
             if dtype is None or not jnp.issubdtype(dtype, jnp.floating):
                 raise ValueError(f"the nonlinear function map gives phi of dtype {dtype} for a real "
                                  f"q of dtype {jnp.result_type(float)}: phi must return real "
-                                 "floating values of q's precision")
+                                 "floating-point values")
 
     @functools.cached_property
     def inverse_matrix(self) -> tuple[tuple[float, ...], ...]:

@@ -53,6 +53,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 
 from fsmc.model.controller import Controller
 from fsmc.studies.schema import system
@@ -235,7 +236,7 @@ def from_dict(data: dict, name: str = "study", base: Path | None = None, **overr
     if len(set(t["params"])) != len(t["params"]):
         raise ValueError(f"{name}: tune.params has duplicates: {t['params']}")
     tables = {t_: data[t_] for t_ in SYSTEM_TABLES if t_ in data}
-    _check_size(name, values, _samples(name, tables.get("scenario", {})))
+    _check_size(name, values, _samples(name, tables.get("scenario", {}), tables.get("machine")))
     built = system(name, tables, Path.cwd() if base is None else Path(base))
     g0 = built[5]
     # log space: a per-coordinate gain needs every value > 0; a shared one scales its
@@ -296,15 +297,26 @@ def from_dict(data: dict, name: str = "study", base: Path | None = None, **overr
     return Study(name, values, tables, built)
 
 
-def _samples(name: str, scenario: dict) -> float:
+def _samples(name: str, scenario: dict, machine=None) -> float:
     """Samples per rollout, horizon / dt, from a [scenario] table (checked numbers only; the
-    system tables' own checks follow)."""
-    from fsmc.studies.schema import number
+    system tables' own checks follow); where a catalogue machine keeps its own scenario
+    (`fsmc.studies.schema.MACHINE_SCENARIO_KEYS`), its horizon and dt are the defaults."""
+    from fsmc.studies.schema import MACHINE_SCENARIO_KEYS, number
 
     if not isinstance(scenario, dict):
         raise ValueError(f"{name}: [scenario] must be a table, got {scenario!r}")
-    dt = number(f"{name}: scenario.dt", scenario.get("dt", 1e-4), lo=0.0, lo_open=True)
-    horizon = number(f"{name}: scenario.horizon", scenario.get("horizon", 1.0), lo=0.0, lo_open=True)
+    horizon0, dt0 = 1.0, 1e-4
+    label = machine.get("name") if isinstance(machine, dict) else None
+    if isinstance(label, str) and label != "paper" and set(scenario) <= set(MACHINE_SCENARIO_KEYS):
+        from fsmc import machines
+
+        if label in machines.names() and machines.get(label).scenario_of is not None:
+            sc = machines.get(label).scenario
+            dt0 = float(np.asarray(sc.dt))
+            horizon0 = sc.n_steps * dt0
+    dt = number(f"{name}: scenario.dt", scenario.get("dt", dt0), lo=0.0, lo_open=True)
+    horizon = number(f"{name}: scenario.horizon", scenario.get("horizon", horizon0), lo=0.0,
+                     lo_open=True)
     return horizon / dt
 
 
